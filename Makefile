@@ -1,0 +1,57 @@
+# Every target installs what it needs into a project-local .venv, through a stamp file that is
+# rebuilt whenever pyproject.toml or the constraints (the exact versions CI tested) change.
+PYTHON ?= $(shell command -v python3.11 || command -v python3)
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+
+ENV           ?= hgs
+SEED          ?= 0
+METHOD        ?= vrbfn
+STEPS         ?= 1000000
+EVAL_EPISODES ?= 1000
+RUNS          ?= runs
+
+.PHONY: install test exp bench lint format notebooks lock clean
+
+install: $(STAMP)
+
+$(STAMP): pyproject.toml constraints.txt
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -c constraints.txt -e ".[dev]"
+	@touch $@
+
+test: $(STAMP)
+	$(PY) -m pytest -q
+
+exp: $(STAMP)
+	$(PY) -m experiments.train --env $(ENV) --seed $(SEED) --method $(METHOD) \
+	    --steps $(STEPS) --eval-episodes $(EVAL_EPISODES) --runs $(RUNS)
+
+bench: $(STAMP)
+	$(PY) -m experiments.bench_extract
+	$(PY) -m experiments.bench_ppo
+
+lint: $(STAMP)
+	$(PY) -m ruff format --check .
+	$(PY) -m ruff check .
+
+format: $(STAMP)
+	$(PY) -m ruff format .
+	$(PY) -m ruff check --fix .
+
+notebooks: $(STAMP)
+	$(PY) -m jupytext --sync notebooks/*.py
+	$(PY) -m pytest -q --nbmake notebooks/
+
+# Re-resolve the newest versions allowed by pyproject.toml and pin them for CI.
+lock:
+	rm -rf /tmp/vrbfn_lock && $(PYTHON) -m venv /tmp/vrbfn_lock
+	/tmp/vrbfn_lock/bin/pip install -q --upgrade pip
+	/tmp/vrbfn_lock/bin/pip install -q -e ".[dev]"
+	/tmp/vrbfn_lock/bin/pip freeze --exclude-editable | grep -v '^-e' > constraints.txt
+	rm -rf /tmp/vrbfn_lock
+
+clean:
+	rm -rf $(VENV) .pytest_cache .ruff_cache

@@ -1,0 +1,1 @@
+"""Entry points: training, benchmarks and studies. Run as ``python -m experiments.<name>``."""

@@ -1,0 +1,238 @@
+"""Tests for vrbfn_jax.extract: the fast path against Eq. 2, masks, shapes, errors."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from vrbfn_jax import extract as E
+
+from .conftest import compile_log
+
+
+@pytest.fixture(scope="module")
+def params():
+    return E.init(jax.random.key(0), num_fields=334, channels=3)
+
+
+def _images(shape, dtype, seed=0):
+    rng = np.random.default_rng(seed)
+    if dtype == np.uint8:
+        return rng.integers(0, 256, shape, dtype=np.uint8)
+    return rng.random(shape, dtype=np.float32)
+
+
+def test_init_shapes_and_ranges(params):
+    assert params.mu_xy.shape == (334, 2) and params.sigma_xy.shape == (334, 2)
+    assert params.mu_z.shape == (334, 3) and params.sigma_z.shape == (334, 3)
+    assert all(a.dtype == jnp.float32 for a in params)
+    assert E.num_features(params) == 1002
+    assert float(params.sigma_xy.min()) >= 0.005 and float(params.sigma_xy.max()) <= 0.1
+    assert float(params.mu_xy.min()) >= 0.0 and float(params.mu_xy.max()) <= 1.0
+    np.testing.assert_allclose(params.sigma_z, 0.1)
+
+
+def test_init_keyword_choices():
+    p = E.init(jax.random.key(1), 10, 1, sigma_xy_range=(0.2, 0.3), sigma_z=(0.05, 0.2))
+    assert p.mu_z.shape == (10, 1)
+    assert 0.2 <= float(p.sigma_xy.min()) and float(p.sigma_xy.max()) <= 0.3
+    assert 0.05 <= float(p.sigma_z.min()) and float(p.sigma_z.max()) <= 0.2
+
+
+def test_same_key_same_params_different_key_different():
+    a = E.init(jax.random.key(7))
+    b = E.init(jax.random.key(7))
+    c = E.init(jax.random.key(8))
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x, y)
+    assert not np.array_equal(a.mu_xy, c.mu_xy)
+
+
+@pytest.mark.parametrize("hw", [(64, 64), (48, 80), (120, 160)])
+@pytest.mark.parametrize("dtype", [np.uint8, np.float32])
+def test_fast_path_matches_reference(params, hw, dtype):
+    h, w = hw
+    m = E.masks(params, h, w)
+    imgs = _images((3, h, w, 3), dtype, seed=h + w)
+    fast = E.extract(params, m, imgs)
+    ref = E.extract_reference(params, m, imgs)
+    assert fast.shape == (3, 1002) and fast.dtype == jnp.float32
+    np.testing.assert_allclose(fast, ref, atol=1e-5, rtol=0)
+    assert float(fast.min()) >= 0.0 and float(fast.max()) <= 1.0
+
+
+def test_uint8_and_float_inputs_agree(params):
+    m = E.masks(params, 64, 64)
+    u8 = _images((2, 64, 64, 3), np.uint8)
+    f32 = u8.astype(np.float32) / 255.0
+    np.testing.assert_allclose(E.extract(params, m, u8), E.extract(params, m, f32), atol=1e-6)
+
+
+def test_image_equal_to_mu_z_gives_ones():
+    # A field whose intensity centre equals the pixel value everywhere: the squared distance
+    # under the mask is 0, so h = exp(0) = 1. The reference gives exactly 1.0; the fast path
+    # computes 0 as G.S^2 - 2 mu G.S + mu^2 in float32 and lands within a few 1e-6 of it.
+    p = E.init(jax.random.key(3), num_fields=5, channels=3)
+    m = E.masks(p, 16, 16)
+    for i in range(5):
+        img = jnp.broadcast_to(p.mu_z[i], (16, 16, 3))
+        ref = E.extract_reference(p, m, img).reshape(5, 3)
+        np.testing.assert_array_equal(ref[i], 1.0)
+        fast = E.extract(p, m, img).reshape(5, 3)
+        np.testing.assert_allclose(fast[i], 1.0, atol=1e-5, rtol=0)
+    # With a float image equal to 0.5 and mu_z = 0.5 - 0.1, h = exp(-0.01 / 0.02) = exp(-0.5).
+    p2 = p._replace(mu_z=jnp.full((5, 3), 0.4, jnp.float32))
+    f2 = E.extract(p2, m, jnp.full((16, 16, 3), 0.5, jnp.float32))
+    np.testing.assert_allclose(f2, np.exp(-0.5), rtol=1e-5)
+
+
+def test_masks_normalised_and_finite_at_8x8_tiny_sigma():
+    p = E.init(jax.random.key(4), num_fields=50, sigma_xy_range=(0.005, 0.005))
+    m = E.masks(p, 8, 8)
+    assert m.shape == (50, 64)
+    assert bool(jnp.isfinite(m).all())
+    np.testing.assert_allclose(m.sum(axis=1), 1.0, atol=1e-5)
+
+
+@pytest.mark.parametrize("hw", [(8, 8), (64, 64), (120, 160)])
+def test_masks_rows_sum_to_one(params, hw):
+    m = E.masks(params, *hw)
+    assert bool(jnp.isfinite(m).all())
+    np.testing.assert_allclose(m.sum(axis=1), 1.0, atol=1e-5)
+
+
+def test_mask_peak_at_field_centre(params):
+    h, w = 64, 80
+    m = np.asarray(E.masks(params, h, w)).reshape(-1, h, w)
+    centres, _ = E.field_geometry(params, h, w)
+    peak = np.stack(np.unravel_index(m.reshape(len(m), -1).argmax(1), (h, w)), 1)  # (row, col)
+    # The peak pixel is the pixel whose centre is nearest the field centre (clipped to the image).
+    expect_col = np.clip(np.rint(centres[:, 0]), 0, w - 1)
+    expect_row = np.clip(np.rint(centres[:, 1]), 0, h - 1)
+    np.testing.assert_array_equal(peak[:, 1], expect_col)
+    np.testing.assert_array_equal(peak[:, 0], expect_row)
+
+
+def test_resolution_independence(params):
+    # A 64x64 image and its 4x nearest-neighbour upsample show the same scene. On white noise
+    # (the worst case: every pixel differs from its neighbours) fields with sigma >= 1 px at 64x64
+    # agree to ~2.4e-3 (measured); sub-pixel fields see one pixel at 64x64 but integrate over a
+    # block edge at 256x256, so they can differ by up to ~0.3. Overall MSE measured ~5e-5.
+    img = _images((2, 64, 64, 3), np.uint8, seed=11)
+    up = img.repeat(4, axis=1).repeat(4, axis=2)
+    f64 = E.extract(params, E.masks(params, 64, 64), img)
+    f256 = E.extract(params, E.masks(params, 256, 256), up)
+    diff = np.abs(np.asarray(f64) - np.asarray(f256))
+    assert float((diff**2).mean()) < 1e-3
+    wide = np.repeat(np.asarray(params.sigma_xy).min(axis=1) * 64 >= 1.0, 3)
+    assert wide.sum() > 100
+    assert float(diff[:, wide].max()) < 5e-3
+
+
+def test_batch_axes_agree(params):
+    m = E.masks(params, 32, 32)
+    imgs = _images((2, 3, 32, 32, 3), np.uint8)
+    f_tb = E.extract(params, m, imgs)
+    f_b = E.extract(params, m, imgs[0])
+    f_1 = E.extract(params, m, imgs[0, 1])
+    assert f_tb.shape == (2, 3, 1002) and f_b.shape == (3, 1002) and f_1.shape == (1002,)
+    np.testing.assert_allclose(f_tb[0], f_b, atol=1e-6)
+    np.testing.assert_allclose(f_b[1], f_1, atol=1e-6)
+
+
+def test_feature_order_is_field_major(params):
+    m = E.masks(params, 16, 16)
+    img = _images((16, 16, 3), np.float32)
+    f = E.extract(params, m, img)
+    # Changing field 7's intensity centre on channel 2 only moves feature 7*3 + 2.
+    p2 = params._replace(mu_z=params.mu_z.at[7, 2].add(0.3))
+    changed = np.flatnonzero(np.asarray(E.extract(p2, m, img)) != np.asarray(f))
+    np.testing.assert_array_equal(changed, [7 * 3 + 2])
+
+
+def test_no_recompile_on_second_call(params):
+    m = E.masks(params, 24, 24)
+    E.extract(params, m, _images((5, 24, 24, 3), np.uint8, seed=1))  # warm the cache
+    with compile_log() as compiles:
+        E.extract(params, m, _images((5, 24, 24, 3), np.uint8, seed=2))
+    assert compiles == []
+    with compile_log() as compiles:  # the check itself can fail: a new shape does compile
+        E.extract(params, m, _images((6, 24, 24, 3), np.uint8, seed=2))
+    assert compiles
+
+
+def test_works_under_user_jit_and_vmap(params):
+    m = E.masks(params, 16, 16)
+    imgs = _images((4, 16, 16, 3), np.float32)
+    direct = E.extract(params, m, imgs)
+    jitted = jax.jit(E.extract)(params, m, imgs)
+    vmapped = jax.vmap(E.extract, in_axes=(None, None, 0))(params, m, imgs)
+    np.testing.assert_allclose(jitted, direct, atol=1e-6)
+    np.testing.assert_allclose(vmapped, direct, atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "images, match",
+    [
+        (np.zeros((64, 64), np.uint8), r"rank >= 3.*\(64, 64\)"),
+        (np.zeros((2, 64, 64, 4), np.uint8), r"4 channels.*C=3"),
+        (np.zeros((2, 32, 32, 3), np.uint8), r"masks have shape \(334, 4096\).*\(334, 1024\)"),
+        (np.zeros((2, 64, 64, 3), np.float64), r"dtype float64.*allowed: uint8"),
+        (np.zeros((2, 64, 64, 3), np.int32), r"dtype int32.*allowed: uint8"),
+    ],
+)
+def test_bad_input_raises_clear_error(params, images, match):
+    m = E.masks(params, 64, 64)
+    with pytest.raises(ValueError, match=match):
+        E.extract(params, m, images)
+    with pytest.raises(ValueError, match=match):
+        E.extract_reference(params, m, images)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"num_fields": 0}, "num_fields and channels must be >= 1"),
+        ({"num_fields": 3.5}, "num_fields must be a positive int"),
+        ({"sigma_xy_range": (0.2, 0.1)}, "sigma_xy_range must satisfy"),
+        ({"mu_z_range": (0.0, 2.0)}, "mu_z_range must satisfy"),
+        ({"sigma_z": -1.0}, "sigma_z must be in"),
+    ],
+)
+def test_bad_init_arguments(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        E.init(jax.random.key(0), **kwargs)
+
+
+def test_bad_mask_size(params):
+    with pytest.raises(ValueError, match="height must be a positive int"):
+        E.masks(params, 0, 64)
+
+
+def test_flax_module_matches_function():
+    mod = E.VRBFN(height=32, width=32, num_fields=20, channels=3)
+    imgs = _images((2, 32, 32, 3), np.uint8)
+    variables = mod.init(jax.random.key(5), imgs)
+    assert "params" not in variables  # nothing trainable
+    rbf = E.RBFParams(*variables["constants"]["rbf"])
+    m = E.masks(rbf, 32, 32)
+    np.testing.assert_array_equal(variables["constants"]["masks"], m)
+    np.testing.assert_allclose(mod.apply(variables, imgs), E.extract(rbf, m, imgs), atol=1e-7)
+
+
+def test_helpers(params):
+    centres, sizes = E.field_geometry(params, 64, 32)
+    assert centres.shape == (334, 2) and sizes.shape == (334, 2)
+    np.testing.assert_allclose(sizes[:, 0], np.asarray(params.sigma_xy[:, 0]) * 32, rtol=1e-6)
+    fmap = E.field_map(params, 64, 32)
+    assert fmap.shape == (64, 32) and float(fmap.max()) <= 1.0 and float(fmap.min()) >= 0.0
+    m = E.masks(params, 64, 32)
+    feats = E.extract(params, m, _images((64, 32, 3), np.uint8))
+    amap = E.activation_map(m, feats, 64, 32)
+    assert amap.shape == (64, 32, 3)
+    # Each field paints its own activation at its peak pixel, unless a stronger field covers it.
+    peak = np.asarray(m).argmax(axis=1)
+    painted = np.asarray(amap).reshape(-1, 3)[peak]
+    assert np.all(painted >= np.asarray(feats).reshape(334, 3) - 1e-6)
+    with pytest.raises(ValueError, match="features must have shape"):
+        E.activation_map(m, feats[:-1], 64, 32)

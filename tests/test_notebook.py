@@ -1,0 +1,38 @@
+"""The activation-map notebook runs headless, and its .py source and .ipynb agree."""
+
+import os
+from pathlib import Path
+
+import jupytext
+import nbformat
+import pytest
+from nbclient import NotebookClient
+
+NOTEBOOKS = Path(__file__).resolve().parent.parent / "notebooks"
+
+
+def _code_cells(nb) -> list[str]:
+    return [c.source.strip() for c in nb.cells if c.cell_type == "code"]
+
+
+@pytest.mark.parametrize("name", ["activation_maps"])
+def test_pair_in_sync(name):
+    py = jupytext.read(NOTEBOOKS / f"{name}.py")
+    ipynb = nbformat.read(NOTEBOOKS / f"{name}.ipynb", as_version=4)
+    assert _code_cells(py) == _code_cells(ipynb), (
+        f"notebooks/{name}.ipynb is out of date: run `jupytext --sync notebooks/{name}.py`"
+    )
+
+
+@pytest.mark.parametrize("name", ["activation_maps"])
+def test_notebook_runs(name, tmp_path, monkeypatch):
+    monkeypatch.setenv("VRBFN_NOTEBOOK_SMALL", "1")
+    monkeypatch.setenv("MPLBACKEND", "Agg")
+    monkeypatch.chdir(tmp_path)  # vizdoom writes _vizdoom.ini into the working directory
+    nb = jupytext.read(NOTEBOOKS / f"{name}.py")
+    client = NotebookClient(
+        nb, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}}
+    )
+    client.execute(env=dict(os.environ))
+    errors = [o for c in nb.cells for o in c.get("outputs", []) if o.get("output_type") == "error"]
+    assert not errors

@@ -1,0 +1,367 @@
+"""The Visual Radial Basis Function Network extractor (paper, section 3.1, Eq. 1 and 2).
+
+Place in the data flow: env frames (``uint8[..., H, W, C]``) -> **extract** -> features
+(``float32[..., N*C]``) -> actor and critic MLPs. The extractor is fixed: it is drawn once from a
+key and never trained. It is data (:class:`RBFParams`, and the normalised masks computed from it
+for one image size) plus pure functions::
+
+    params = init(key, num_fields=334, channels=3)   # RBFParams
+    m      = masks(params, height, width)            # float32[N, H*W], each row sums to 1
+    feats  = extract(params, m, images)              # float32[..., N*C], values in [0, 1]
+    ref    = extract_reference(params, m, images)    # direct Eq. 2, the slow reference
+
+Pixel (row r, column c) of an H x W image sits at x = (c + 0.5)/W, y = (r + 0.5)/H, so a field
+covers the same part of the scene at every resolution (the paper's Table 4 relies on this).
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = [
+    "RBFParams",
+    "init",
+    "masks",
+    "extract",
+    "extract_reference",
+    "VRBFN",
+    "num_features",
+    "field_geometry",
+    "field_map",
+    "activation_map",
+]
+
+_FLOAT_DTYPES = (jnp.float32, jnp.float16, jnp.bfloat16)
+
+
+class RBFParams(NamedTuple):
+    """The fixed parameters of a VRBFN with N receptive fields over C colour channels.
+
+    Attributes:
+      mu_xy: float32[N, 2], field centres (x then y) in [0, 1] image coordinates.
+      sigma_xy: float32[N, 2], spatial standard deviations, in units of image width and height.
+      mu_z: float32[N, C], intensity centres of the per-channel RBFs, in [0, 1].
+      sigma_z: float32[N, C], intensity widths of the per-channel RBFs.
+    """
+
+    mu_xy: jax.Array
+    sigma_xy: jax.Array
+    mu_z: jax.Array
+    sigma_z: jax.Array
+
+    @property
+    def num_fields(self) -> int:
+        return int(self.mu_xy.shape[0])
+
+    @property
+    def channels(self) -> int:
+        return int(self.mu_z.shape[1])
+
+
+def num_features(params: RBFParams) -> int:
+    """Length of the feature vector, N * C."""
+    return params.num_fields * params.channels
+
+
+def _check_range(name: str, lo_hi, lo_bound: float, hi_bound: float) -> tuple[float, float]:
+    try:
+        lo, hi = (float(v) for v in lo_hi)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a pair (low, high) of floats, got {lo_hi!r}") from None
+    if not (lo_bound <= lo <= hi <= hi_bound):
+        raise ValueError(
+            f"{name} must satisfy {lo_bound} <= low <= high <= {hi_bound}, got ({lo}, {hi})"
+        )
+    return lo, hi
+
+
+def init(
+    key: jax.Array,
+    num_fields: int = 334,
+    channels: int = 3,
+    *,
+    sigma_xy_range: tuple[float, float] = (0.005, 0.1),
+    mu_xy_range: tuple[float, float] = (0.0, 1.0),
+    mu_z_range: tuple[float, float] = (0.0, 1.0),
+    sigma_z: float | tuple[float, float] = 0.1,
+) -> RBFParams:
+    """Draws the random receptive fields and colour RBFs.
+
+    Paper defaults, and how we read them: the paper has "1002 Gaussian neurons" and a VRBFN agent of
+    257k trainable parameters. Separate 128-unit actor and critic hidden layers on 1002 inputs give
+    1002 * 128 * 2 = 256.5k, so 1002 is the number of *features*: 334 receptive fields x 3 colour
+    RBFs. Hence ``num_fields=334, channels=3``. Readers who take 1002 to be the number of fields use
+    ``num_fields=1002`` (3006 features).
+
+    Args:
+      key: a ``jax.random.key``.
+      num_fields: N, the number of 2-D Gaussian receptive fields.
+      channels: C, the number of colour channels (one intensity RBF per channel and field).
+      sigma_xy_range: uniform range of the spatial standard deviations (paper: [0.005, 0.1]).
+      mu_xy_range: uniform range of the field centres.
+      mu_z_range: uniform range of the intensity centres.
+      sigma_z: intensity width: a float (paper: 0.1), or a (low, high) range to draw from.
+
+    Returns:
+      RBFParams with mu_xy, sigma_xy: float32[N, 2] and mu_z, sigma_z: float32[N, C].
+    """
+    if isinstance(num_fields, bool) or not isinstance(num_fields, int | np.integer):
+        raise ValueError(f"num_fields must be a positive int, got {num_fields!r}")
+    if isinstance(channels, bool) or not isinstance(channels, int | np.integer):
+        raise ValueError(f"channels must be a positive int, got {channels!r}")
+    if num_fields < 1 or channels < 1:
+        raise ValueError(
+            f"num_fields and channels must be >= 1, got num_fields={num_fields}, "
+            f"channels={channels}"
+        )
+    s_lo, s_hi = _check_range("sigma_xy_range", sigma_xy_range, 1e-6, 10.0)
+    m_lo, m_hi = _check_range("mu_xy_range", mu_xy_range, 0.0, 1.0)
+    z_lo, z_hi = _check_range("mu_z_range", mu_z_range, 0.0, 1.0)
+    if isinstance(sigma_z, tuple | list):
+        sz_lo, sz_hi = _check_range("sigma_z", sigma_z, 1e-6, 10.0)
+    else:
+        sz_lo = sz_hi = float(sigma_z)
+        if not 1e-6 <= sz_lo <= 10.0:
+            raise ValueError(f"sigma_z must be in [1e-6, 10], got {sigma_z!r}")
+
+    k_mu, k_sigma, k_z, k_sz = jax.random.split(key, 4)
+    n, c = int(num_fields), int(channels)
+    uniform = lambda k, shape, lo, hi: jax.random.uniform(
+        k, shape, jnp.float32, minval=lo, maxval=hi
+    )
+    return RBFParams(
+        mu_xy=uniform(k_mu, (n, 2), m_lo, m_hi),
+        sigma_xy=uniform(k_sigma, (n, 2), s_lo, s_hi),
+        mu_z=uniform(k_z, (n, c), z_lo, z_hi),
+        sigma_z=uniform(k_sz, (n, c), sz_lo, sz_hi),
+    )
+
+
+def _pixel_coords(height: int, width: int) -> tuple[jax.Array, jax.Array]:
+    """Pixel-centre coordinates: x: float32[W], y: float32[H], both in (0, 1)."""
+    x = (jnp.arange(width, dtype=jnp.float32) + 0.5) / width
+    y = (jnp.arange(height, dtype=jnp.float32) + 0.5) / height
+    return x, y
+
+
+def _log_fields(params: RBFParams, height: int, width: int) -> jax.Array:
+    """log G_i of Eq. 1 (with its minus sign) at every pixel: float32[N, H, W]."""
+    x, y = _pixel_coords(height, width)
+    mu_x, mu_y = params.mu_xy[:, 0:1], params.mu_xy[:, 1:2]
+    s_x, s_y = params.sigma_xy[:, 0:1], params.sigma_xy[:, 1:2]
+    log_gx = -((x[None, :] - mu_x) ** 2) / (2.0 * s_x**2)  # [N, W]
+    log_gy = -((y[None, :] - mu_y) ** 2) / (2.0 * s_y**2)  # [N, H]
+    return log_gy[:, :, None] + log_gx[:, None, :]
+
+
+def _check_size(height, width) -> tuple[int, int]:
+    for name, v in (("height", height), ("width", width)):
+        if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 1:
+            raise ValueError(f"{name} must be a positive int, got {v!r}")
+    return int(height), int(width)
+
+
+@functools.partial(jax.jit, static_argnames=("height", "width"))
+def _masks(params: RBFParams, height: int, width: int) -> jax.Array:
+    log_g = _log_fields(params, height, width).reshape(params.mu_xy.shape[0], height * width)
+    # Normalising in log space (softmax subtracts the max) keeps the masks finite even when
+    # sigma = 0.005 makes every exp(log G) underflow to 0 on a small image.
+    return jax.nn.softmax(log_g, axis=-1)
+
+
+def masks(params: RBFParams, height: int, width: int) -> jax.Array:
+    """Normalised receptive fields, G_i / sum(G_i) (Eq. 1 and 2).
+
+    Args:
+      params: RBFParams with N fields.
+      height, width: image size in pixels.
+
+    Returns:
+      float32[N, H*W], row-major over (row, column); each row is finite and sums to 1.
+    """
+    height, width = _check_size(height, width)
+    return _masks(params, height=height, width=width)
+
+
+def _check_inputs(params: RBFParams, m: jax.Array, images) -> tuple[int, int, int]:
+    """Validates shapes and dtypes; returns (H, W, C). Works on tracers too (static shapes)."""
+    shape = tuple(images.shape)
+    n, c = params.mu_z.shape
+    if len(shape) < 3:
+        raise ValueError(
+            f"images must have shape [..., H, W, C] (rank >= 3), "
+            f"got shape {shape} (rank {len(shape)})"
+        )
+    h, w, ch = shape[-3:]
+    if ch != c:
+        raise ValueError(
+            f"images have {ch} channels (shape {shape}) but the params expect C={c}: "
+            f"expected [..., H, W, {c}]"
+        )
+    if tuple(m.shape) != (n, h * w):
+        raise ValueError(
+            f"masks have shape {tuple(m.shape)} but images of size {h}x{w} with N={n} fields "
+            f"need masks of shape ({n}, {h * w}); compute them with masks(params, {h}, {w})"
+        )
+    dtype = jnp.dtype(images.dtype)
+    if dtype != jnp.uint8 and dtype not in [jnp.dtype(d) for d in _FLOAT_DTYPES]:
+        raise ValueError(
+            f"images have dtype {dtype}; allowed: uint8 (0..255) or float32/float16/bfloat16 "
+            "in [0, 1]"
+        )
+    return h, w, c
+
+
+def _to_unit(images: jax.Array) -> jax.Array:
+    if images.dtype == jnp.uint8:
+        return images.astype(jnp.float32) / 255.0
+    return images.astype(jnp.float32)
+
+
+@jax.jit
+def _extract(params: RBFParams, m: jax.Array, images: jax.Array) -> jax.Array:
+    lead = images.shape[:-3]
+    h, w, c = images.shape[-3:]
+    s = _to_unit(images).reshape(-1, h * w, c)  # [B, P, C]
+    # Eq. 2 as two matrix products: sum_p G^(S - mu)^2 = G^.S^2 - 2 mu G^.S + mu^2 (sum_p G^ = 1).
+    # S and S^2 share one GEMM: [B, P, 2C] x [N, P] -> [B, N, 2C].
+    s_cat = jnp.concatenate([s, s * s], axis=-1)
+    moments = jnp.einsum("bpk,np->bnk", s_cat, m, precision=jax.lax.Precision.HIGHEST)
+    mean, sq = moments[..., :c], moments[..., c:]
+    mu = params.mu_z
+    var = jnp.maximum(sq - 2.0 * mu * mean + mu * mu, 0.0)  # rounding can push it below 0
+    h_act = jnp.exp(-var / (2.0 * params.sigma_z**2))
+    return h_act.reshape(*lead, -1)
+
+
+def extract(params: RBFParams, m: jax.Array, images) -> jax.Array:
+    """VRBFN features of a batch of images (Eq. 2), through matrix products.
+
+    Args:
+      params: RBFParams with N fields and C channels.
+      m: float32[N, H*W], the masks from ``masks(params, H, W)``.
+      images: uint8[..., H, W, C] (divided by 255) or float[..., H, W, C] in [0, 1], with any
+        number of leading batch axes.
+
+    Returns:
+      float32[..., N*C] in [0, 1], field-major: feature ``i*C + ch`` is field i on channel ch.
+
+    Raises:
+      ValueError: on a wrong rank, channel count, mask size or dtype.
+    """
+    _check_inputs(params, m, images)
+    return _extract(params, m, images)
+
+
+@jax.jit
+def _extract_reference(params: RBFParams, m: jax.Array, images: jax.Array) -> jax.Array:
+    lead = images.shape[:-3]
+    h, w, c = images.shape[-3:]
+    s = _to_unit(images).reshape(-1, h * w, c)  # [B, P, C]
+
+    def one_field(g_hat, mu_z, sigma_z):  # g_hat: [P], mu_z, sigma_z: [C] -> [B, C]
+        sq_dist = jnp.sum(((s - mu_z) ** 2) * g_hat[None, :, None], axis=1)
+        return jnp.exp(-sq_dist / (2.0 * sigma_z**2))
+
+    h_act = jax.vmap(one_field, out_axes=1)(m, params.mu_z, params.sigma_z)  # [B, N, C]
+    return h_act.reshape(*lead, -1)
+
+
+def extract_reference(params: RBFParams, m: jax.Array, images) -> jax.Array:
+    """Eq. 2 evaluated directly, field by field (vmapped). Slow; for tests and for readers.
+
+    Same arguments, result and errors as :func:`extract`.
+    """
+    _check_inputs(params, m, images)
+    return _extract_reference(params, m, images)
+
+
+class VRBFN(nn.Module):
+    """A thin Flax wrapper: ``images[..., H, W, C] -> features[..., N*C]``.
+
+    The RBF params and masks live in the ``"constants"`` collection, not in ``"params"``, so an
+    optimiser over ``variables["params"]`` never touches them. They are drawn from the ``"params"``
+    RNG at ``init``.
+    """
+
+    height: int = 64
+    width: int = 64
+    num_fields: int = 334
+    channels: int = 3
+    sigma_xy_range: tuple[float, float] = (0.005, 0.1)
+    sigma_z: float = 0.1
+
+    @nn.compact
+    def __call__(self, images: jax.Array) -> jax.Array:
+        rbf = self.variable(
+            "constants",
+            "rbf",
+            lambda: init(
+                self.make_rng("params"),
+                self.num_fields,
+                self.channels,
+                sigma_xy_range=self.sigma_xy_range,
+                sigma_z=self.sigma_z,
+            ),
+        )
+        m = self.variable("constants", "masks", lambda: masks(rbf.value, self.height, self.width))
+        return extract(rbf.value, m.value, images)
+
+
+# ----------------------------------------------------------------------------------------------
+# Helpers for visualisation and analysis (notebooks, sparsity studies).
+
+
+def field_geometry(params: RBFParams, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """Receptive-field centres and sizes in pixel units.
+
+    Returns:
+      centres: float32[N, 2], (column, row) of each centre; pixel (r, c) has its centre at (c, r).
+      sizes: float32[N, 2], the standard deviations (sigma_x * W, sigma_y * H) in pixels.
+    """
+    height, width = _check_size(height, width)
+    mu = np.asarray(params.mu_xy)
+    sig = np.asarray(params.sigma_xy)
+    scale = np.array([width, height], np.float32)
+    return (mu * scale - 0.5).astype(np.float32), (sig * scale).astype(np.float32)
+
+
+def field_map(params: RBFParams, height: int, width: int) -> jax.Array:
+    """All receptive fields overlaid: max_i G_i at every pixel, float32[H, W] in [0, 1]."""
+    height, width = _check_size(height, width)
+    return jnp.exp(jnp.max(_log_fields(params, height, width), axis=0))
+
+
+def activation_map(m: jax.Array, features: jax.Array, height: int, width: int) -> jax.Array:
+    """Paints features back on the image plane.
+
+    Each field paints its activation with its own footprint (its mask scaled to peak 1); where
+    fields overlap, the strongest wins.
+
+    Args:
+      m: float32[N, H*W], the masks.
+      features: float32[N*C] (field-major), one image's features.
+      height, width: the size that ``m`` was computed for.
+
+    Returns:
+      float32[H, W, C] in [0, 1].
+    """
+    height, width = _check_size(height, width)
+    n, p = m.shape
+    if p != height * width:
+        raise ValueError(f"masks have {p} pixels per row, expected height*width={height * width}")
+    if features.ndim != 1 or features.shape[0] % n:
+        raise ValueError(
+            f"features must have shape [N*C] with N={n}, got shape {tuple(features.shape)}"
+        )
+    c = features.shape[0] // n
+    foot = m / jnp.max(m, axis=1, keepdims=True)  # [N, P], peak 1
+    act = features.reshape(n, c)
+    painted = jnp.max(foot[:, :, None] * act[:, None, :], axis=0)  # [P, C]
+    return painted.reshape(height, width, c)
