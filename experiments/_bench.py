@@ -29,6 +29,23 @@ def time_call(fn: Callable[[], object], *, reps: int = 10, warmup: int = 2) -> f
     return times[len(times) // 2]
 
 
+def time_interleaved(
+    fns: dict[str, Callable[[], object]], *, reps: int = 10, warmup: int = 2
+) -> dict[str, float]:
+    """Median wall time of each ``fn()``, the calls interleaved so that load from other
+    processes on this shared machine falls on all of them alike."""
+    for _ in range(warmup):
+        for fn in fns.values():
+            jax.block_until_ready(fn())
+    times: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(reps):
+        for k, fn in fns.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn())
+            times[k].append(time.perf_counter() - t0)
+    return {k: sorted(v)[len(v) // 2] for k, v in times.items()}
+
+
 def git_commit() -> str:
     try:
         out = subprocess.run(

@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments._bench import time_call, write_result
+from experiments._bench import time_call, time_interleaved, write_result
 from vrbfn_jax import extract as E
 
 
@@ -25,7 +25,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--ref-batch", type=int, default=16, help="the slow reference runs smaller")
     ap.add_argument("--size", type=int, default=64)
     ap.add_argument("--fields", type=int, default=334)
-    ap.add_argument("--reps", type=int, default=10)
+    ap.add_argument("--reps", type=int, default=30)
     args = ap.parse_args(argv)
     t_start = time.perf_counter()
 
@@ -36,12 +36,15 @@ def main(argv: list[str] | None = None) -> dict:
     imgs = jnp.asarray(rng.integers(0, 256, (b, hw, hw, c), dtype=np.uint8))
     ref_imgs = imgs[: args.ref_batch]
 
-    t_fast = time_call(lambda: E.extract(params, m, imgs), reps=args.reps)
-    t_ref = time_call(lambda: E.extract_reference(params, m, ref_imgs), reps=max(3, args.reps // 3))
     a = jnp.asarray(rng.random((2 * c * b, hw * hw), dtype=np.float32))
     g = jnp.asarray(rng.random((hw * hw, args.fields), dtype=np.float32))
     gemm = jax.jit(lambda x, y: jnp.dot(x, y, precision=jax.lax.Precision.HIGHEST))
-    t_gemm = time_call(lambda: gemm(a, g), reps=args.reps)
+    fast = time_interleaved(
+        {"extract": lambda: E.extract(params, m, imgs), "gemm": lambda: gemm(a, g)},
+        reps=args.reps,
+    )
+    t_fast, t_gemm = fast["extract"], fast["gemm"]
+    t_ref = time_call(lambda: E.extract_reference(params, m, ref_imgs), reps=max(3, args.reps // 3))
 
     fps = {
         "extract": b / t_fast,
