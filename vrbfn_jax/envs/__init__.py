@@ -1,0 +1,47 @@
+"""The paper's five tasks as gymnasium envs, and batched host-side stepping.
+
+``import vrbfn_jax.envs`` registers the ids below with gymnasium. Short names are what the CLI's
+``ENV=`` takes.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+
+ENV_IDS = {
+    "dtc": "vrbfn_jax/DefendTheCenter-v0",
+    "hgs": "vrbfn_jax/HealthGatheringSupreme-v0",
+    "mwh": "vrbfn_jax/MyWayHome-v0",
+    "loc": "vrbfn_jax/Localization-v0",
+    "reach": "vrbfn_jax/Reaching-v0",
+}
+
+_ENTRY = {
+    "dtc": ("vrbfn_jax.envs.doom:DoomEnv", {"scenario": "dtc"}),
+    "hgs": ("vrbfn_jax.envs.doom:DoomEnv", {"scenario": "hgs"}),
+    "mwh": ("vrbfn_jax.envs.doom:DoomEnv", {"scenario": "mwh"}),
+    "loc": ("vrbfn_jax.envs.bullet:LocalizationEnv", {}),
+    "reach": ("vrbfn_jax.envs.bullet:ReachingEnv", {}),
+}
+
+for _short, _id in ENV_IDS.items():
+    if _id not in gym.registry:
+        _entry, _kwargs = _ENTRY[_short]
+        # The time limits live inside the envs (they must report truncated with a real frame).
+        gym.register(_id, entry_point=_entry, kwargs=_kwargs, disable_env_checker=True)
+
+
+def env_id(name: str) -> str:
+    """A short name (``hgs``) or a full id -> the registered gymnasium id."""
+    if name in ENV_IDS:
+        return ENV_IDS[name]
+    if name in ENV_IDS.values():
+        return name
+    raise ValueError(
+        f"unknown env {name!r}; allowed: {', '.join(ENV_IDS)} (or {', '.join(ENV_IDS.values())})"
+    )
+
+
+def make(name: str, **kwargs) -> gym.Env:
+    """``gymnasium.make`` by short name or id, e.g. ``make("hgs", obs_size=128)``."""
+    return gym.make(env_id(name), **kwargs)
