@@ -31,7 +31,9 @@ class Scenario:
 
 SCENARIOS = {
     "dtc": Scenario("defend_the_center", ("TURN_LEFT", "TURN_RIGHT", "ATTACK"), "kills"),
-    "hgs": Scenario("health_gathering_supreme", ("TURN_LEFT", "TURN_RIGHT", "MOVE_FORWARD"), "survive"),
+    "hgs": Scenario(
+        "health_gathering_supreme", ("TURN_LEFT", "TURN_RIGHT", "MOVE_FORWARD"), "survive"
+    ),
     "mwh": Scenario(
         "my_way_home",
         ("TURN_LEFT", "TURN_RIGHT", "MOVE_FORWARD", "MOVE_LEFT", "MOVE_RIGHT"),
