@@ -174,7 +174,7 @@ class DoomEnv(gym.Env):
             truncated = True  # an engine-side end we do not model (should not happen)
         self._return += reward
         self._native_return += native
-        tics = game.get_episode_time()
+        tics = game.get_episode_time() - game.get_episode_start_time()  # the agent's tics
         info = {"native_reward": native, "tics": int(tics)}
         if terminated or truncated:
             info["episode"] = {

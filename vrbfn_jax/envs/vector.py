@@ -1,0 +1,316 @@
+"""Batched host-side stepping: N copies of one env in worker processes, frames in shared memory.
+
+Place in the data flow: envs (here) -> ``uint8[N, H, W, 3]`` numpy batch -> bridge -> extract.
+Each of W workers steps N/W envs in turn; frames land in one shared-memory block, so only small
+arrays cross the pipes. Episodes reset themselves on the step that ends them; that step's real
+final frame is returned in ``final_obs`` so the learner can bootstrap a truncated episode.
+
+Workers start with ``forkserver``, which is safe after JAX has started its threads. A simulator
+that dies (its process killed, or any error in ``step``) is rebuilt in its worker, and a worker
+that dies is restarted; the episode in flight is reported as truncated, with a warning.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import traceback
+import warnings
+from multiprocessing import shared_memory
+
+import numpy as np
+
+_REPLY_TIMEOUT_S = 120.0
+
+
+def _make(name: str, kwargs: dict):
+    import vrbfn_jax.envs as envs  # registers the ids in the worker
+
+    return envs.make(name, **kwargs)
+
+
+def _env_seeds(seed: int, n: int) -> list[int]:
+    """Independent per-env seeds derived from one seed."""
+    return [int(s) for s in np.random.SeedSequence(seed).generate_state(n)]
+
+
+class _Block:
+    """The envs of one worker, stepped in turn. Used in-process too (``num_workers=0``)."""
+
+    def __init__(self, name, kwargs, seeds, obs_view, final_view):
+        self.name, self.kwargs, self.seeds = name, kwargs, list(seeds)
+        self.obs, self.final = obs_view, final_view
+        self.envs = [_make(name, kwargs) for _ in seeds]
+        self.rebuilds = 0
+
+    def reset(self):
+        for i, (env, s) in enumerate(zip(self.envs, self.seeds, strict=True)):
+            self.obs[i], _ = env.reset(seed=s)
+
+    def _rebuild(self, i, err):
+        try:
+            self.envs[i].close()
+        except Exception:  # the simulator is already gone
+            pass
+        self.rebuilds += 1
+        self.envs[i] = _make(self.name, self.kwargs)
+        # A fresh seed, derived from the original one, so a rebuilt env doesn't replay episodes.
+        self.obs[i], _ = self.envs[i].reset(seed=_env_seeds(self.seeds[i] + self.rebuilds, 1)[0])
+        return f"env {i}: simulator died ({type(err).__name__}: {err}); rebuilt"
+
+    def step(self, actions):
+        k = len(self.envs)
+        reward, native = np.zeros(k, np.float32), np.zeros(k, np.float32)
+        term, trunc = np.zeros(k, bool), np.zeros(k, bool)
+        episodes, errors = [], []
+        for i, (env, a) in enumerate(zip(self.envs, actions, strict=True)):
+            try:
+                obs, r, te, tr, info = env.step(int(a))
+            except ValueError:
+                raise
+            except Exception as err:  # noqa: BLE001 - any simulator failure
+                self.final[i] = self.obs[i]
+                errors.append(self._rebuild(i, err))
+                trunc[i] = True
+                continue
+            reward[i], term[i], trunc[i] = r, te, tr
+            native[i] = info.get("native_reward", r)
+            if te or tr:
+                self.final[i] = obs
+                episodes.append((i, info.get("episode", {})))
+                obs, _ = env.reset()
+            self.obs[i] = obs
+        return reward, native, term, trunc, episodes, errors
+
+    def close(self):
+        for env in self.envs:
+            env.close()
+
+
+def _worker(conn, shm_name, shape, lo, hi, name, kwargs, seeds):
+    shm = shared_memory.SharedMemory(name=shm_name)
+    try:
+        buf = np.ndarray((2, *shape), np.uint8, buffer=shm.buf)
+        block = _Block(name, kwargs, seeds, buf[0, lo:hi], buf[1, lo:hi])
+        conn.send(("ok", None))
+        while True:
+            cmd, arg = conn.recv()
+            if cmd == "reset":
+                block.reset()
+                conn.send(("ok", None))
+            elif cmd == "step":
+                conn.send(("ok", block.step(arg)))
+            elif cmd == "close":
+                block.close()
+                conn.send(("ok", None))
+                break
+    except (EOFError, KeyboardInterrupt):
+        pass
+    except Exception as err:  # noqa: BLE001 - report it to the parent, which raises it
+        try:
+            conn.send(("error", f"{type(err).__name__}: {err}\n{traceback.format_exc()}"))
+        except OSError:
+            pass
+    finally:
+        del buf
+        shm.close()
+
+
+class VectorEnv:
+    """N copies of one env. ``step`` returns numpy batches; episodes reset on their last step.
+
+    Args:
+      name: a short name (``hgs``) or a registered id.
+      num_envs: N.
+      num_workers: worker processes (N must divide evenly); 0 steps everything in this process.
+      seed: all env seeds derive from it (``np.random.SeedSequence``).
+      env_kwargs: keyword arguments for ``gymnasium.make`` (``obs_size``, ``frame_skip``, ...).
+
+    ``step(actions)`` returns ``(obs, reward, terminated, truncated, info)`` with ``obs``
+    uint8[N, H, W, 3] (the next step's start frames), float32[N] rewards, bool[N] flags, and
+    ``info`` holding ``final_obs`` uint8[N, H, W, 3] (the real last frame, valid where an episode
+    ended), ``native_reward`` float32[N] and ``episodes``: a list of ``(env_index, stats)``.
+    """
+
+    def __init__(
+        self, name, num_envs, num_workers=0, seed=0, env_kwargs=None, start_method="forkserver"
+    ):
+        import vrbfn_jax.envs as envs
+
+        envs.env_id(name)  # a clear error for an unknown name, before any process starts
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        if num_workers < 0 or (num_workers and num_envs % num_workers):
+            raise ValueError(f"num_workers={num_workers} must be 0 or divide num_envs={num_envs}")
+        self.name, self.kwargs = name, dict(env_kwargs or {})
+        self.num_envs, self.num_workers = num_envs, num_workers
+        probe = _make(name, self.kwargs)
+        self.single_observation_space = probe.observation_space
+        self.single_action_space = probe.action_space
+        probe.close()
+        self.obs_shape = (num_envs, *self.single_observation_space.shape)
+        self.seeds = _env_seeds(seed, num_envs)
+        self.restarts = 0
+        self._pending = None
+        self._last_obs = np.zeros(self.obs_shape, np.uint8)
+        if num_workers == 0:
+            self._shm = None
+            self._buf = np.zeros((2, *self.obs_shape), np.uint8)
+            self._block = _Block(name, self.kwargs, self.seeds, self._buf[0], self._buf[1])
+            return
+        self._ctx = mp.get_context(start_method)
+        size = int(np.prod((2, *self.obs_shape)))
+        self._shm = shared_memory.SharedMemory(create=True, size=size)
+        self._buf = np.ndarray((2, *self.obs_shape), np.uint8, buffer=self._shm.buf)
+        self._per = num_envs // num_workers
+        self._procs = [None] * num_workers
+        self._conns = [None] * num_workers
+        for w in range(num_workers):
+            self._start_worker(w, self.seeds[w * self._per : (w + 1) * self._per])
+
+    # -- workers --------------------------------------------------------------------------------
+
+    def _start_worker(self, w, seeds):
+        lo, hi = w * self._per, (w + 1) * self._per
+        parent, child = self._ctx.Pipe()
+        proc = self._ctx.Process(
+            target=_worker,
+            args=(child, self._shm.name, self.obs_shape, lo, hi, self.name, self.kwargs, seeds),
+            daemon=True,
+        )
+        proc.start()
+        child.close()
+        self._procs[w], self._conns[w] = proc, parent
+        self._recv(w, restart=False)
+
+    def _recv(self, w, restart=True):
+        conn = self._conns[w]
+        try:
+            if not conn.poll(_REPLY_TIMEOUT_S):
+                raise TimeoutError(f"no reply in {_REPLY_TIMEOUT_S:.0f} s")
+            status, payload = conn.recv()
+        except (EOFError, OSError, TimeoutError) as err:
+            if not restart:
+                raise RuntimeError(f"worker {w} failed to start: {err}") from None
+            return self._restart(w, err)
+        if status == "error":
+            if payload.startswith("ValueError"):
+                raise ValueError(payload.splitlines()[0].removeprefix("ValueError: "))
+            if not restart:
+                raise RuntimeError(f"worker {w} failed: {payload}")
+            return self._restart(w, RuntimeError(payload.splitlines()[0]))
+        return payload
+
+    def _restart(self, w, err):
+        """Replaces a dead worker; its episodes in flight end as truncated."""
+        self.restarts += 1
+        warnings.warn(f"vector env: worker {w} died ({err}); restarting it", stacklevel=3)
+        proc = self._procs[w]
+        if proc.is_alive():
+            proc.kill()
+        proc.join(timeout=5)
+        lo, hi = w * self._per, (w + 1) * self._per
+        self._buf[1, lo:hi] = self._last_obs[lo:hi]
+        seeds = _env_seeds(self.seeds[lo] + self.restarts, self._per)
+        self._start_worker(w, seeds)
+        self._conns[w].send(("reset", None))
+        self._recv(w, restart=False)
+        k = self._per
+        zeros = np.zeros(k, np.float32)
+        return zeros, zeros.copy(), np.zeros(k, bool), np.ones(k, bool), [], [str(err)]
+
+    # -- API ------------------------------------------------------------------------------------
+
+    def reset(self) -> np.ndarray:
+        if self.num_workers == 0:
+            self._block.reset()
+        else:
+            for conn in self._conns:
+                conn.send(("reset", None))
+            for w in range(self.num_workers):
+                self._recv(w, restart=False)
+        self._last_obs = self._buf[0].copy()
+        return self._last_obs.copy()
+
+    def _check_actions(self, actions) -> np.ndarray:
+        actions = np.asarray(actions)
+        n = self.single_action_space.n
+        if actions.shape != (self.num_envs,):
+            raise ValueError(f"actions must have shape ({self.num_envs},), got {actions.shape}")
+        if not np.issubdtype(actions.dtype, np.integer) or actions.min() < 0 or actions.max() >= n:
+            raise ValueError(
+                f"actions must be integers in [0, {n}) for Discrete({n}), got {actions.tolist()}"
+            )
+        return actions.astype(np.int64)
+
+    def step_async(self, actions):
+        actions = self._check_actions(actions)
+        if self.num_workers == 0:
+            self._pending = actions
+            return
+        for w, conn in enumerate(self._conns):
+            try:
+                conn.send(("step", actions[w * self._per : (w + 1) * self._per]))
+            except OSError:
+                pass  # the worker is dead; _recv restarts it
+        self._pending = True
+
+    def step_wait(self):
+        if self._pending is None:
+            raise RuntimeError("step_wait() without step_async()")
+        if self.num_workers == 0:
+            parts = [self._block.step(self._pending)]
+        else:
+            parts = [self._recv(w) for w in range(self.num_workers)]
+        self._pending = None
+        reward = np.concatenate([p[0] for p in parts])
+        native = np.concatenate([p[1] for p in parts])
+        term = np.concatenate([p[2] for p in parts])
+        trunc = np.concatenate([p[3] for p in parts])
+        per = self._per if self.num_workers else self.num_envs
+        episodes = [(w * per + i, ep) for w, p in enumerate(parts) for i, ep in p[4]]
+        errors = [e for p in parts for e in p[5]]
+        if errors and self.num_workers == 0:
+            self.restarts += len(errors)
+            for e in errors:
+                warnings.warn(f"vector env: {e}", stacklevel=2)
+        elif errors:
+            self.restarts += sum("rebuilt" in e for e in errors)
+            for e in errors:
+                if "rebuilt" in e:
+                    warnings.warn(f"vector env: {e}", stacklevel=2)
+        obs = self._buf[0].copy()
+        info = {
+            "final_obs": self._buf[1].copy(),
+            "native_reward": native,
+            "episodes": episodes,
+            "restarts": self.restarts,
+        }
+        self._last_obs = obs
+        return obs, reward, term, trunc, info
+
+    def step(self, actions):
+        self.step_async(actions)
+        return self.step_wait()
+
+    def close(self):
+        if self.num_workers == 0:
+            self._block.close()
+            return
+        for w, conn in enumerate(self._conns):
+            try:
+                conn.send(("close", None))
+                conn.poll(10) and conn.recv()
+            except (OSError, EOFError):
+                pass
+            self._procs[w].join(timeout=5)
+            if self._procs[w].is_alive():
+                self._procs[w].kill()
+        self._shm.close()
+        self._shm.unlink()
+        self._shm = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
