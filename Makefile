@@ -32,6 +32,7 @@ exp: $(STAMP)
 bench: $(STAMP)
 	$(PY) -m experiments.bench_extract
 	$(PY) -m experiments.bench_ppo
+	$(PY) -m experiments.bench_envs
 
 lint: $(STAMP)
 	$(PY) -m ruff format --check .

@@ -1,0 +1,187 @@
+"""Benchmark of the five envs: alone, through the vector env, and against a bare DoomGame loop.
+
+The bare loop (ViZDoom's engine with the same settings and random actions, in the same number
+of processes, no resize) is the physical limit of this machine; it is timed in the same run.
+Also times the PyBullet rendering with our renderer flags against the TinyRenderer defaults.
+Writes ``results/bench_envs.json``.
+
+    python -m experiments.bench_envs [--steps 4000] [--envs 8] [--workers 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import os
+import tempfile
+import time
+
+import numpy as np
+
+from experiments._bench import write_result
+from vrbfn_jax import envs
+from vrbfn_jax.envs.vector import VectorEnv
+
+NAMES = ["dtc", "hgs", "mwh", "loc", "reach"]
+
+
+def _single(name, steps):
+    env = envs.make(name)
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    n_act = env.action_space.n
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        _, _, te, tr, _ = env.step(int(rng.integers(n_act)))
+        if te or tr:
+            env.reset()
+    dt = time.perf_counter() - t0
+    env.close()
+    return steps / dt
+
+
+def _vector(name, steps, n, workers):
+    with VectorEnv(name, n, num_workers=workers, seed=0) as venv:
+        venv.reset()
+        rng = np.random.default_rng(0)
+        n_act = venv.single_action_space.n
+        t0 = time.perf_counter()
+        for _ in range(steps // n):
+            venv.step(rng.integers(0, n_act, n))
+        return (steps // n) * n / (time.perf_counter() - t0)
+
+
+def _bare_worker(scenario, games, steps, out):
+    import vizdoom as vzd
+
+    from vrbfn_jax.envs.doom import RESOLUTIONS, SCENARIOS
+
+    sc = SCENARIOS[scenario]
+    pool = []
+    for g in range(games):
+        game = vzd.DoomGame()
+        game.load_config(os.path.join(vzd.scenarios_path, f"{sc.cfg}.cfg"))
+        game.set_window_visible(False)
+        game.set_sound_enabled(False)
+        game.set_screen_format(vzd.ScreenFormat.RGB24)
+        game.set_screen_resolution(RESOLUTIONS[(160, 120)])
+        game.set_seed(g)
+        game.init()
+        game.new_episode()
+        pool.append(game)
+    k = len(sc.buttons)
+    acts = [[0] * k] + [[int(i == j) for i in range(k)] for j in range(k)]
+    rng = np.random.default_rng(0)
+    t0 = time.perf_counter()
+    for _ in range(steps // games):
+        for game in pool:
+            game.make_action(acts[rng.integers(len(acts))], 4)
+            if game.is_episode_finished():
+                game.new_episode()
+            else:
+                game.get_state().screen_buffer  # noqa: B018 - read the frame, as an agent would
+    out.put(((steps // games) * games, time.perf_counter() - t0))
+    for game in pool:
+        game.close()
+
+
+def _bare(scenario, steps, n, workers):
+    ctx = mp.get_context("forkserver")
+    q = ctx.Queue()
+    procs = [
+        ctx.Process(target=_bare_worker, args=(scenario, n // workers, steps // workers, q))
+        for _ in range(workers)
+    ]
+    for p in procs:
+        p.start()
+    res = [q.get() for _ in procs]
+    for p in procs:
+        p.join()
+    return sum(s / dt for s, dt in res)
+
+
+def _render_speedup(frames=200):
+    """Frames/s of the reaching scene with our render flags vs the TinyRenderer defaults."""
+    import pybullet as pb
+
+    from vrbfn_jax.envs import bullet
+
+    env = envs.make("reach").unwrapped
+    env.reset(seed=0)
+    eye = env._cube_pos + np.array(bullet.SCENE["reach_eye_offset"])
+    view = pb.computeViewMatrix(eye, env._cube_pos, [0, 0, 1])
+    out = {}
+    for label, kw in {
+        "default": {},
+        "ours": {"shadow": 0, "flags": pb.ER_NO_SEGMENTATION_MASK},
+    }.items():
+        t0 = time.perf_counter()
+        for _ in range(frames):
+            pb.getCameraImage(
+                64,
+                64,
+                view,
+                env._proj,
+                renderer=pb.ER_TINY_RENDERER,
+                physicsClientId=env._client,
+                **kw,
+            )
+        out[label] = frames / (time.perf_counter() - t0)
+    env.close()
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=4000, help="steps per ViZDoom measurement")
+    ap.add_argument("--bullet-steps", type=int, default=800)
+    ap.add_argument("--envs", type=int, default=8)
+    ap.add_argument("--workers", type=int, default=2)
+    args = ap.parse_args(argv)
+    t_start = time.perf_counter()
+    os.chdir(tempfile.mkdtemp())  # vizdoom writes _vizdoom.ini into the working directory
+    rows = {}
+    for name in NAMES:
+        steps = args.steps if name in ("dtc", "hgs", "mwh") else args.bullet_steps
+        row = {
+            "single": _single(name, steps),
+            "vector": _vector(name, steps, args.envs, args.workers),
+        }
+        if name in ("dtc", "hgs", "mwh"):
+            row["bare"] = _bare(name, steps, args.envs, args.workers)
+            row["vector_to_bare"] = row["vector"] / row["bare"]
+        rows[name] = {
+            k: round(v, 3 if k.endswith("bare") and "_" in k else 1) for k, v in row.items()
+        }
+    render = _render_speedup()
+    figures = {
+        "settings": {
+            "envs": args.envs,
+            "workers": args.workers,
+            "obs": "64x64x3",
+            "frame_skip": 4,
+            "render": "160x120",
+        },
+        "steps_per_s": rows,
+        "reach_render_fps": {k: round(v, 1) for k, v in render.items()},
+        "reach_render_speedup": round(render["ours"] / render["default"], 2),
+        "target": "vector >= 0.8 x bare (ViZDoom)",
+    }
+    print(f"env-steps/s, random actions; vector = {args.envs} envs in {args.workers} workers")
+    print(f"  {'env':<7}{'single':>9}{'vector':>9}{'bare':>9}{'vec/bare':>10}")
+    for name, r in rows.items():
+        bare = f"{r['bare']:>9.0f}{r['vector_to_bare']:>10.2f}" if "bare" in r else ""
+        print(f"  {name:<7}{r['single']:>9.0f}{r['vector']:>9.0f}{bare}")
+    print(
+        f"  reach render fps: default {render['default']:.0f}, ours {render['ours']:.0f} "
+        f"(x{figures['reach_render_speedup']})"
+    )
+    path = write_result(
+        "bench_envs", figures, "python -m experiments.bench_envs", time.perf_counter() - t_start
+    )
+    print(f"  wrote {path}")
+    return figures
+
+
+if __name__ == "__main__":
+    main()
