@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments import cartpole
-from experiments._bench import time_call, write_result
+from experiments._bench import time_call, time_interleaved, write_result
 from vrbfn_jax import ppo
 from vrbfn_jax.networks import ActionSpec
 
@@ -28,7 +28,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--steps", type=int, default=128)
     ap.add_argument("--features", type=int, default=1002)
     ap.add_argument("--actions", type=int, default=4)
-    ap.add_argument("--reps", type=int, default=10)
+    ap.add_argument("--reps", type=int, default=20)
     ap.add_argument("--skip-cartpole", action="store_true")
     args = ap.parse_args(argv)
     t_start = time.perf_counter()
@@ -49,8 +49,6 @@ def main(argv: list[str] | None = None) -> dict:
         truncated=jnp.zeros((t, b), bool),
     )
     key = jax.random.key(1)
-    t_update = time_call(lambda: learner.update(state, batch, key), reps=args.reps)
-
     actor, critic = learner.networks
 
     @jax.jit
@@ -64,9 +62,14 @@ def main(argv: list[str] | None = None) -> dict:
         return g
 
     obs_flat = batch.obs.reshape(t * b, f)
-    t_bare = time_call(
-        lambda: bare(state.actor_params, state.critic_params, obs_flat), reps=args.reps
+    times = time_interleaved(
+        {
+            "update": lambda: learner.update(state, batch, key),
+            "bare": lambda: bare(state.actor_params, state.critic_params, obs_flat),
+        },
+        reps=args.reps,
     )
+    t_update, t_bare = times["update"], times["bare"]
     obs_act = batch.obs[0]
     t_act = time_call(lambda: learner.act(state, obs_act, key), reps=50)
 
