@@ -216,7 +216,7 @@ class VectorEnv:
         self._recv(w, restart=False)
         k = self._per
         zeros = np.zeros(k, np.float32)
-        return zeros, zeros.copy(), np.zeros(k, bool), np.ones(k, bool), [], [str(err)]
+        return zeros, zeros.copy(), np.zeros(k, bool), np.ones(k, bool), [], []
 
     # -- API ------------------------------------------------------------------------------------
 
@@ -268,16 +268,10 @@ class VectorEnv:
         trunc = np.concatenate([p[3] for p in parts])
         per = self._per if self.num_workers else self.num_envs
         episodes = [(w * per + i, ep) for w, p in enumerate(parts) for i, ep in p[4]]
-        errors = [e for p in parts for e in p[5]]
-        if errors and self.num_workers == 0:
-            self.restarts += len(errors)
-            for e in errors:
-                warnings.warn(f"vector env: {e}", stacklevel=2)
-        elif errors:
-            self.restarts += sum("rebuilt" in e for e in errors)
-            for e in errors:
-                if "rebuilt" in e:
-                    warnings.warn(f"vector env: {e}", stacklevel=2)
+        errors = [e for p in parts for e in p[5]]  # simulators rebuilt inside their block
+        self.restarts += len(errors)
+        for e in errors:
+            warnings.warn(f"vector env: {e}", stacklevel=2)
         obs = self._buf[0].copy()
         info = {
             "final_obs": self._buf[1].copy(),
