@@ -210,6 +210,16 @@ class ReachingEnv(_BulletEnv):
         names = {i[12].decode(): i[0] for i in infos}
         self._tips = (names["left_finger_tip"], names["right_finger_tip"])
 
+    def _drive(self):
+        """Position control of the 12 joints towards ``self._q``."""
+        pb.setJointMotorControlArray(
+            self._kuka,
+            self._joints,
+            pb.POSITION_CONTROL,
+            targetPositions=self._q.tolist(),
+            physicsClientId=self._client,
+        )
+
     def _effector(self) -> np.ndarray:
         pos = [pb.getLinkState(self._kuka, t, physicsClientId=self._client)[0] for t in self._tips]
         return np.mean(pos, axis=0)
@@ -226,13 +236,7 @@ class ReachingEnv(_BulletEnv):
         self._q = np.zeros(12)
         for j in self._joints:
             pb.resetJointState(self._kuka, j, 0.0, 0.0, physicsClientId=c)
-        pb.setJointMotorControlArray(
-            self._kuka,
-            self._joints,
-            pb.POSITION_CONTROL,
-            targetPositions=self._q.tolist(),
-            physicsClientId=c,
-        )
+        self._drive()
         xy = [
             self.np_random.uniform(*SCENE["reach_cube_x"]),
             self.np_random.uniform(*SCENE["reach_cube_y"]),
@@ -256,13 +260,7 @@ class ReachingEnv(_BulletEnv):
                 self._lo[j],
                 self._hi[j],
             )
-            pb.setJointMotorControlArray(
-                self._kuka,
-                self._joints,
-                pb.POSITION_CONTROL,
-                targetPositions=self._q.tolist(),
-                physicsClientId=c,
-            )
+            self._drive()
         for _ in range(SCENE["reach_substeps"]):
             pb.stepSimulation(physicsClientId=c)
         # The cube is fixed in place: the task is to reach it, and a nudged cube would also move

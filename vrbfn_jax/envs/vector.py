@@ -65,7 +65,7 @@ class _Block:
         for i, (env, a) in enumerate(zip(self.envs, actions, strict=True)):
             try:
                 obs, r, te, tr, info = env.step(int(a))
-            except ValueError:
+            except ValueError:  # a bad action is the caller's error, not a dead simulator
                 raise
             except Exception as err:  # noqa: BLE001 - any simulator failure
                 self.final[i] = self.obs[i]
