@@ -13,6 +13,8 @@ that dies is restarted; the episode in flight is reported as truncated, with a w
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
+import tempfile
 import traceback
 import warnings
 from multiprocessing import shared_memory
@@ -28,7 +30,7 @@ def _make(name: str, kwargs: dict):
     return envs.make(name, **kwargs)
 
 
-def _env_seeds(seed: int, n: int) -> list[int]:
+def _env_seeds(seed, n: int) -> list[int]:
     """Independent per-env seeds derived from one seed."""
     return [int(s) for s in np.random.SeedSequence(seed).generate_state(n)]
 
@@ -42,7 +44,9 @@ class _Block:
         self.envs = [_make(name, kwargs) for _ in seeds]
         self.rebuilds = 0
 
-    def reset(self):
+    def reset(self, seeds=None):
+        if seeds is not None:
+            self.seeds = list(seeds)
         for i, (env, s) in enumerate(zip(self.envs, self.seeds, strict=True)):
             self.obs[i], _ = env.reset(seed=s)
 
@@ -87,7 +91,15 @@ class _Block:
 
 
 def _worker(conn, shm_name, shape, lo, hi, name, kwargs, seeds):
+    # A session of its own: a Ctrl-C at the terminal goes to the trainer, which saves and stops
+    # the workers itself, not to the workers and their simulators.
+    os.setsid()
+    # A private working directory: ViZDoom writes _vizdoom.ini and _vizdoom/ into it, and
+    # workers creating the same folder at once race (seen: "Failed to create ./_vizdoom/").
+    workdir = tempfile.TemporaryDirectory(prefix="vrbfn_worker_")
+    os.chdir(workdir.name)
     shm = shared_memory.SharedMemory(name=shm_name)
+    buf = None
     try:
         buf = np.ndarray((2, *shape), np.uint8, buffer=shm.buf)
         block = _Block(name, kwargs, seeds, buf[0, lo:hi], buf[1, lo:hi])
@@ -95,7 +107,7 @@ def _worker(conn, shm_name, shape, lo, hi, name, kwargs, seeds):
         while True:
             cmd, arg = conn.recv()
             if cmd == "reset":
-                block.reset()
+                block.reset(arg)
                 conn.send(("ok", None))
             elif cmd == "step":
                 conn.send(("ok", block.step(arg)))
@@ -113,6 +125,7 @@ def _worker(conn, shm_name, shape, lo, hi, name, kwargs, seeds):
     finally:
         del buf
         shm.close()
+        workdir.cleanup()
 
 
 class VectorEnv:
@@ -220,12 +233,18 @@ class VectorEnv:
 
     # -- API ------------------------------------------------------------------------------------
 
-    def reset(self) -> np.ndarray:
+    def reset(self, seed=None) -> np.ndarray:
+        """Resets every env with its seed. With ``seed`` (an int or a sequence of ints), the
+        per-env seeds are first derived from it anew."""
+        seeds = None
+        if seed is not None:
+            self.seeds = seeds = _env_seeds(seed, self.num_envs)
         if self.num_workers == 0:
-            self._block.reset()
+            self._block.reset(seeds)
         else:
-            for conn in self._conns:
-                conn.send(("reset", None))
+            for w, conn in enumerate(self._conns):
+                part = None if seeds is None else seeds[w * self._per : (w + 1) * self._per]
+                conn.send(("reset", part))
             for w in range(self.num_workers):
                 self._recv(w, restart=False)
         self._last_obs = self._buf[0].copy()

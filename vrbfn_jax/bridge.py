@@ -1,0 +1,63 @@
+"""The numpy-to-JAX bridge: host rollout buffers in, a device :class:`ppo.Batch` out.
+
+Place in the data flow: vector env (numpy, host) -> **bridge** -> jitted act / update (JAX).
+All host-device traffic goes through here, in whole batches: one transfer of frames per env step,
+one transfer of a rollout per update.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vrbfn_jax import ppo
+
+
+def to_device(frames: np.ndarray) -> jax.Array:
+    """uint8[N, H, W, C] host frames -> a device array (uint8 stays uint8: 4x less to move)."""
+    return jnp.asarray(frames)
+
+
+class RolloutBuffer:
+    """Preallocated host arrays for T steps of N envs.
+
+    ``obs`` holds what the heads consume (features, float32[T, N, F]). ``next_values`` is filled
+    at :meth:`finish`: V(s_{t+1}) from the next step's value, or from the real final frame where
+    a time limit cut the episode.
+    """
+
+    def __init__(self, t: int, n: int, obs_dim: int, action_shape: tuple[int, ...] = ()):
+        self.t, self.n = t, n
+        self.obs = np.zeros((t, n, obs_dim), np.float32)
+        self.actions = np.zeros((t, n, *action_shape), np.int32 if not action_shape else np.float32)
+        self.log_probs = np.zeros((t, n), np.float32)
+        self.values = np.zeros((t + 1, n), np.float32)
+        self.rewards = np.zeros((t, n), np.float32)
+        self.terminated = np.zeros((t, n), bool)
+        self.truncated = np.zeros((t, n), bool)
+        self.final_values = np.zeros((t, n), np.float32)
+
+    def add(self, i, obs, action, log_prob, value, reward, terminated, truncated):
+        self.obs[i] = obs
+        self.actions[i] = action
+        self.log_probs[i] = log_prob
+        self.values[i] = value
+        self.rewards[i] = reward
+        self.terminated[i] = terminated
+        self.truncated[i] = truncated
+
+    def finish(self, last_value: np.ndarray) -> ppo.Batch:
+        """Closes the rollout with V(s_T) and returns it as a device batch of [T, N] arrays."""
+        self.values[self.t] = last_value
+        next_values = np.where(self.truncated, self.final_values, self.values[1:])
+        return ppo.Batch(
+            obs=jnp.asarray(self.obs),
+            actions=jnp.asarray(self.actions),
+            log_probs=jnp.asarray(self.log_probs),
+            values=jnp.asarray(self.values[: self.t]),
+            rewards=jnp.asarray(self.rewards),
+            next_values=jnp.asarray(next_values),
+            terminated=jnp.asarray(self.terminated),
+            truncated=jnp.asarray(self.truncated),
+        )

@@ -1,0 +1,140 @@
+"""The training run's config: one frozen dataclass, documented field by field.
+
+``python -m experiments.train --help`` shows every field (tyro). Per-env defaults follow the
+paper: 64x64 RGB, frame skip 4, 334 fields x 3 colours = 1002 features, sigma_xy in
+[0.005, 0.1], sigma_z = 0.1, separate 128-unit actor and critic.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from vrbfn_jax.envs import ENV_IDS
+from vrbfn_jax.ppo import PPOConfig
+
+METHODS = ("vrbfn",)
+EVAL_POLICIES = ("greedy", "sample")
+
+
+@dataclasses.dataclass(frozen=True)
+class VRBFNConfig:
+    """The fixed VRBFN extractor (paper, section 3.1)."""
+
+    num_fields: int = 334
+    """Receptive fields; x 3 colour RBFs = the paper's 1002 features."""
+    sigma_xy_min: float = 0.005
+    """Smallest spatial standard deviation (paper: 0.005)."""
+    sigma_xy_max: float = 0.1
+    """Largest spatial standard deviation (paper: 0.1)."""
+    sigma_z: float = 0.1
+    """Intensity width of each colour RBF (paper: 0.1)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Train VRBFN + PPO on one of the paper's tasks, then evaluate it the paper's way."""
+
+    env: str = "hgs"
+    """Task: dtc, hgs, mwh, loc or reach."""
+    method: str = "vrbfn"
+    """Feature extractor. vrbfn for now; the paper's baselines come later."""
+    seed: int = 0
+    """The one seed: params, actions, minibatches and env seeds all derive from it."""
+    steps: int = 1_000_000
+    """Env steps to train for (the paper's budget: one million)."""
+    eval_episodes: int = 1000
+    """Test episodes after training, on seeds disjoint from training (paper: 1000)."""
+    eval_policy: str = "greedy"
+    """greedy (the most probable action, as the paper) or sample."""
+    runs: str = "runs"
+    """Root folder; the run lives in <runs>/<env>/<method>/seed<k>/."""
+    num_envs: int = 8
+    """Parallel envs."""
+    num_workers: int = 2
+    """Worker processes stepping the envs (one per core here)."""
+    rollout_steps: int = 128
+    """Steps per env between PPO updates (T); a batch is num_envs x rollout_steps."""
+    obs_size: int = 64
+    """Side of the square RGB observation (paper: 64)."""
+    frame_skip: int = 4
+    """ViZDoom frame skip (paper: 4). Ignored by the PyBullet tasks."""
+    checkpoint_every: int = 100
+    """Updates between checkpoints (about a minute at full speed here). Envs are re-seeded at
+    each checkpoint, so that a run resumed from one replays the uninterrupted run exactly."""
+    overwrite: bool = False
+    """Start afresh in a run directory that holds a different config."""
+    vrbfn: VRBFNConfig = dataclasses.field(default_factory=VRBFNConfig)
+    """The extractor."""
+    ppo: PPOConfig = dataclasses.field(default_factory=PPOConfig)
+    """The learner."""
+
+
+class ConfigError(ValueError):
+    """A bad setting, reported as one line."""
+
+
+def validate(cfg: TrainConfig) -> TrainConfig:
+    if cfg.env not in ENV_IDS:
+        raise ConfigError(f"unknown ENV {cfg.env!r}; valid: {', '.join(ENV_IDS)}")
+    if cfg.method not in METHODS:
+        raise ConfigError(f"unknown METHOD {cfg.method!r}; valid: {', '.join(METHODS)}")
+    if cfg.eval_policy not in EVAL_POLICIES:
+        raise ConfigError(
+            f"unknown eval policy {cfg.eval_policy!r}; valid: {', '.join(EVAL_POLICIES)}"
+        )
+    positive = ("steps", "num_envs", "rollout_steps", "checkpoint_every")
+    for name in positive:
+        if getattr(cfg, name) <= 0:
+            raise ConfigError(f"{name.upper()} must be > 0, got {getattr(cfg, name)}")
+    if cfg.eval_episodes < 0:
+        raise ConfigError(f"EVAL_EPISODES must be >= 0, got {cfg.eval_episodes}")
+    if cfg.num_workers < 0 or (cfg.num_workers and cfg.num_envs % cfg.num_workers):
+        raise ConfigError(
+            f"num_workers={cfg.num_workers} must be 0 or divide num_envs={cfg.num_envs}"
+        )
+    if (cfg.num_envs * cfg.rollout_steps) % cfg.ppo.num_minibatches:
+        raise ConfigError(
+            f"num_envs x rollout_steps = {cfg.num_envs * cfg.rollout_steps} must be divisible "
+            f"by ppo.num_minibatches = {cfg.ppo.num_minibatches}"
+        )
+    if cfg.obs_size < 8:
+        raise ConfigError(f"obs_size must be >= 8, got {cfg.obs_size}")
+    if cfg.steps < cfg.num_envs * cfg.rollout_steps:
+        raise ConfigError(
+            f"STEPS={cfg.steps} is less than one rollout "
+            f"(num_envs x rollout_steps = {cfg.num_envs * cfg.rollout_steps})"
+        )
+    return cfg
+
+
+def num_updates(cfg: TrainConfig) -> int:
+    return cfg.steps // (cfg.num_envs * cfg.rollout_steps)
+
+
+def env_kwargs(cfg: TrainConfig) -> dict:
+    kwargs = {"obs_size": cfg.obs_size}
+    if cfg.env in ("dtc", "hgs", "mwh"):
+        kwargs["frame_skip"] = cfg.frame_skip
+    return kwargs
+
+
+def to_dict(cfg) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+# Fields that change where a run lives or how it is driven, not what it computes.
+NOT_COMPARED = ("runs", "overwrite", "eval_episodes", "eval_policy", "num_workers")
+
+
+def differences(saved: dict, current: dict, prefix: str = "") -> list[str]:
+    """The fields (dotted names) whose values differ between two config dicts."""
+    out = []
+    for key in sorted(set(saved) | set(current)):
+        if not prefix and key in NOT_COMPARED:
+            continue
+        a, b = saved.get(key), current.get(key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += differences(a, b, f"{prefix}{key}.")
+        elif a != b:
+            out.append(f"{prefix}{key}: {a!r} -> {b!r}")
+    return out
