@@ -1,29 +1,57 @@
-"""``make exp``: train a VRBFN + PPO agent on one of the paper's five tasks.
+"""``make exp``: train a VRBFN + PPO agent on one of the paper's five tasks, then evaluate it.
 
-The pieces it connects land issue by issue (extractor, PPO learner, environments, pipeline).
-Until the pipeline lands, this entry point says which part is missing and exits non-zero.
+    python -m experiments.train --env hgs --seed 0 [--steps 1000000] [--eval-episodes 1000]
+    python -m experiments.train --help        # every config field, documented
+
+Exit status: 0 done (or already done), 1 stopped on a non-finite loss, 2 bad arguments,
+130 interrupted (a checkpoint was saved; run the same command again to resume).
 """
 
 from __future__ import annotations
 
-import importlib.util
+import contextlib
+import io
 import sys
 
-PIECES = {
-    "vrbfn_jax.extract": "the VRBFN extractor",
-    "vrbfn_jax.ppo": "the PPO learner",
-    "vrbfn_jax.envs": "the ViZDoom and PyBullet environments",
-    "vrbfn_jax.pipeline": "the training pipeline (host loop, checkpoints, logs, evaluation)",
-}
+from vrbfn_jax import config as C
+
+
+def _one_line_tyro_error(text: str) -> str:
+    """tyro draws a box around its error; keep its first real line."""
+    for line in text.splitlines():
+        line = line.strip(" │╭╮╰╯─\t")
+        if line and not line.startswith(("Value error", "Parsing error", "Argument helptext")):
+            return line
+    return "could not parse the arguments"
+
+
+def parse(argv: list[str]) -> C.TrainConfig:
+    import tyro
+
+    if any(a in ("-h", "--help") for a in argv):
+        return tyro.cli(C.TrainConfig, args=argv, description=__doc__)
+    err = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(err):
+            cfg = tyro.cli(C.TrainConfig, args=argv)
+    except SystemExit as exc:
+        if exc.code:
+            raise C.ConfigError(_one_line_tyro_error(err.getvalue())) from None
+        raise
+    return C.validate(cfg)
 
 
 def main(argv: list[str] | None = None) -> int:
-    missing = [desc for mod, desc in PIECES.items() if importlib.util.find_spec(mod) is None]
-    print(
-        "make exp: not available yet; missing: " + "; ".join(missing) + ".",
-        file=sys.stderr,
-    )
-    return 1
+    argv = sys.argv[1:] if argv is None else argv
+    try:
+        cfg = parse(argv)
+        from vrbfn_jax.train import train
+
+        outcome = train(cfg, log=lambda msg: print(msg, flush=True))
+    except C.ConfigError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    return {"finished": 0, "already_done": 0, "nonfinite": 1, "interrupted": 130}[outcome.status]
 
 
 if __name__ == "__main__":

@@ -1,0 +1,163 @@
+"""A run directory, ``<runs>/<env>/<method>/seed<k>/``: config, metrics, TensorBoard, checkpoints.
+
+Checkpoints are Orbax ``CheckpointManager`` steps (absolute path, the last 3 kept), each holding
+the training state, the fixed extractor params and the RNG key as one pytree, and the loop's
+counters as JSON beside it.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import platform
+import subprocess
+from pathlib import Path
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+
+from vrbfn_jax import __version__
+from vrbfn_jax import config as C
+
+CSV_FIELDS = (
+    "update",
+    "env_steps",
+    "episodes",
+    "return_mean",
+    "native_return_mean",
+    "length_mean",
+    "loss",
+    "policy_loss",
+    "value_loss",
+    "entropy",
+    "approx_kl",
+    "clip_frac",
+    "grad_norm",
+    "lr",
+    "std",
+    "nonfinite",
+    "steps_per_s",
+    "time_sim_s",
+    "time_act_s",
+    "time_learn_s",
+    "restarts",
+)
+# Columns that measure the machine, not the computation: they differ between identical runs.
+TIMING_FIELDS = ("steps_per_s", "time_sim_s", "time_act_s", "time_learn_s")
+
+
+def run_path(cfg: C.TrainConfig) -> Path:
+    return Path(cfg.runs).resolve() / cfg.env / cfg.method / f"seed{cfg.seed}"
+
+
+def _git_commit() -> str:
+    try:
+        return subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            check=True,
+            cwd=Path(__file__).resolve().parent,
+        ).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def write_config(path: Path, cfg: C.TrainConfig) -> None:
+    record = {
+        "config": C.to_dict(cfg),
+        "version": __version__,
+        "commit": _git_commit(),
+        "machine": {
+            "platform": platform.platform(),
+            "cpu_count": os.cpu_count(),
+            "jax_backend": jax.default_backend(),
+            "jax_version": jax.__version__,
+        },
+    }
+    path.mkdir(parents=True, exist_ok=True)
+    (path / "config.json").write_text(json.dumps(record, indent=2) + "\n")
+
+
+def read_config(path: Path) -> dict | None:
+    f = path / "config.json"
+    return json.loads(f.read_text())["config"] if f.exists() else None
+
+
+class MetricsLog:
+    """metrics.csv (one row per update) and TensorBoard scalars, resumable at an update."""
+
+    def __init__(self, path: Path, resume_update: int):
+        from tensorboardX import SummaryWriter
+
+        self.csv_path = path / "metrics.csv"
+        rows = []
+        if resume_update and self.csv_path.exists():
+            with self.csv_path.open() as f:
+                rows = [r for r in csv.DictReader(f) if int(r["update"]) <= resume_update]
+        # Rows written after the checkpoint we resume from are dropped: they will be redone.
+        self._file = self.csv_path.open("w", newline="")
+        self._csv = csv.DictWriter(self._file, fieldnames=CSV_FIELDS)
+        self._csv.writeheader()
+        self._csv.writerows(rows)
+        self._file.flush()
+        self._tb = SummaryWriter(str(path / "tb"), purge_step=resume_update + 1)
+
+    def write(self, row: dict) -> None:
+        clean = {k: row.get(k, "") for k in CSV_FIELDS}
+        self._csv.writerow(clean)
+        self._file.flush()
+        step = int(row["env_steps"])
+        for k, v in clean.items():
+            if k not in ("update", "env_steps") and isinstance(v, float | int) and math.isfinite(v):
+                self._tb.add_scalar(f"train/{k}", v, step)
+
+    def close(self) -> None:
+        self._file.close()
+        self._tb.close()
+
+
+def read_metrics(path: Path) -> list[dict]:
+    with (path / "metrics.csv").open() as f:
+        return list(csv.DictReader(f))
+
+
+class Checkpoints:
+    """Orbax checkpoints of ``{"state", "fixed", "key"}`` plus JSON counters, by update."""
+
+    def __init__(self, path: Path, keep: int = 3):
+        self.dir = (path / "checkpoints").resolve()  # Orbax refuses relative paths
+        options = ocp.CheckpointManagerOptions(max_to_keep=keep, enable_async_checkpointing=False)
+        self._mgr = ocp.CheckpointManager(self.dir, options=options)
+
+    def latest(self) -> int | None:
+        return self._mgr.latest_step()
+
+    def save(self, update: int, tree, meta: dict) -> None:
+        tree = {**tree, "key": jax.random.key_data(tree["key"])}
+        self._mgr.save(
+            update,
+            args=ocp.args.Composite(
+                state=ocp.args.StandardSave(tree), meta=ocp.args.JsonSave(meta)
+            ),
+        )
+        self._mgr.wait_until_finished()
+
+    def restore(self, update: int, like) -> tuple[dict, dict]:
+        like = {**like, "key": jax.random.key_data(like["key"])}
+        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like)
+        out = self._mgr.restore(
+            update,
+            args=ocp.args.Composite(
+                state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()
+            ),
+        )
+        tree = dict(out["state"])
+        tree["key"] = jax.random.wrap_key_data(np.asarray(tree["key"]))
+        return tree, dict(out["meta"])
+
+    def close(self) -> None:
+        self._mgr.close()
