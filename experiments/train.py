@@ -17,12 +17,10 @@ from vrbfn_jax import config as C
 
 
 def _one_line_tyro_error(text: str) -> str:
-    """tyro draws a box around its error; keep its first real line."""
-    for line in text.splitlines():
-        line = line.strip(" │╭╮╰╯─\t")
-        if line and not line.startswith(("Value error", "Parsing error", "Argument helptext")):
-            return line
-    return "could not parse the arguments"
+    """tyro draws a box around its error: a title, a rule, then the message. Keep the message."""
+    lines = [ln.strip(" │╭╮╰╯─-|+\t") for ln in text.splitlines()]
+    lines = [ln for ln in lines if ln]
+    return lines[1] if len(lines) > 1 else "could not parse the arguments; see --help"
 
 
 def parse(argv: list[str]) -> C.TrainConfig:

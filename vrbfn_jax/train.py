@@ -16,6 +16,7 @@ one jitted ``update``. Everything random derives from ``cfg.seed``:
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import signal
 import sys
@@ -87,6 +88,15 @@ def _build(cfg: C.TrainConfig, obs_shape, action_space):
         return learner.act_greedy(state, encoder.features(fixed, frames))
 
     return encoder, learner, fixed, state, k_loop, policy_step, value_of, greedy_step
+
+
+def _inject_fault(update: int) -> None:
+    """Fault injection for the tests: ``VRBFN_FAULT=kill@3`` (SIGKILL) or ``sigint@2``."""
+    spec = os.environ.get("VRBFN_FAULT")
+    if spec:
+        kind, at = spec.split("@")
+        if int(at) == update:
+            os.kill(os.getpid(), signal.SIGKILL if kind == "kill" else signal.SIGINT)
 
 
 def _env_seed(cfg: C.TrainConfig, update: int) -> list[int]:
@@ -361,6 +371,7 @@ def _loop(cfg, ctx: dict, log, progress) -> str:
                     save(done)
                     if done < total:
                         obs = venv.reset(seed=_env_seed(cfg, done))
+                _inject_fault(done)
                 if interrupt.requested and done < total:
                     if ckpt.latest() != done:
                         save(done)

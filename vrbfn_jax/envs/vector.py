@@ -99,7 +99,7 @@ def _worker(conn, shm_name, shape, lo, hi, name, kwargs, seeds):
     workdir = tempfile.TemporaryDirectory(prefix="vrbfn_worker_")
     os.chdir(workdir.name)
     shm = shared_memory.SharedMemory(name=shm_name)
-    buf = None
+    buf = block = None
     try:
         buf = np.ndarray((2, *shape), np.uint8, buffer=shm.buf)
         block = _Block(name, kwargs, seeds, buf[0, lo:hi], buf[1, lo:hi])
@@ -116,7 +116,9 @@ def _worker(conn, shm_name, shape, lo, hi, name, kwargs, seeds):
                 conn.send(("ok", None))
                 break
     except (EOFError, KeyboardInterrupt):
-        pass
+        # The parent is gone (killed, or crashed): close the simulators rather than orphan them.
+        if block is not None:
+            block.close()
     except Exception as err:  # noqa: BLE001 - report it to the parent, which raises it
         try:
             conn.send(("error", f"{type(err).__name__}: {err}\n{traceback.format_exc()}"))

@@ -1,0 +1,220 @@
+"""The training pipeline end to end, at a tiny scale: artefacts, resume, faults, bad input."""
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from experiments import train as cli
+from vrbfn_jax import config as C
+from vrbfn_jax import ppo, rundir
+from vrbfn_jax import train as T
+
+ROOT = Path(__file__).resolve().parent.parent
+# 2 envs x 32 steps = 64 per update; 6 updates; checkpoints every 2.
+SMALL = [
+    "--env",
+    "hgs",
+    "--steps",
+    "384",
+    "--num-envs",
+    "2",
+    "--num-workers",
+    "0",
+    "--rollout-steps",
+    "32",
+    "--checkpoint-every",
+    "2",
+    "--eval-episodes",
+    "3",
+]
+
+
+def _cfg(tmp_path, **kw) -> C.TrainConfig:
+    cfg = cli.parse([*SMALL, "--runs", str(tmp_path / "runs")])
+    return dataclasses.replace(cfg, **kw)
+
+
+def _quiet(msg):
+    pass
+
+
+def _run_cli(args, tmp, env_extra=None):
+    """Runs the CLI. Output goes through files: simulators that outlive a killed parent for a
+    moment would hold a pipe open."""
+    env = {**os.environ, **(env_extra or {})}
+    tmp = Path(tmp)
+    tmp.mkdir(parents=True, exist_ok=True)
+    with (tmp / "stdout.txt").open("w+") as out, (tmp / "stderr.txt").open("w+") as err:
+        proc = subprocess.run(
+            [sys.executable, "-m", "experiments.train", *args],
+            stdout=out,
+            stderr=err,
+            cwd=ROOT,
+            env=env,
+            timeout=300,
+        )
+        out.seek(0)
+        err.seek(0)
+        return subprocess.CompletedProcess(proc.args, proc.returncode, out.read(), err.read())
+
+
+def _final_params(path: Path, cfg: C.TrainConfig):
+    """The actor and critic params of a run's last checkpoint."""
+    probe = T.VectorEnv(cfg.env, 1, 0, env_kwargs=C.env_kwargs(cfg))
+    _, _, fixed, state, key, *_ = T._build(
+        cfg, probe.single_observation_space.shape, probe.single_action_space
+    )
+    probe.close()
+    ck = rundir.Checkpoints(path)
+    tree, meta = ck.restore(ck.latest(), {"state": state, "fixed": fixed, "key": key})
+    ck.close()
+    return tree["state"], meta
+
+
+def _numbers(rows):
+    """metrics.csv without the columns that time the machine."""
+    return [{k: v for k, v in r.items() if k not in rundir.TIMING_FIELDS} for r in rows]
+
+
+def test_smoke_run_writes_every_artefact(tmp_path):
+    cfg = _cfg(tmp_path)
+    out = T.train(cfg, log=_quiet, progress=False)
+    assert out.status == "finished"
+    p = out.path
+    assert p == (tmp_path / "runs" / "hgs" / "vrbfn" / "seed0").resolve()
+    conf = json.loads((p / "config.json").read_text())
+    assert conf["config"]["env"] == "hgs" and conf["config"]["ppo"]["gamma"] == 0.99
+    assert {"version", "commit", "machine"} <= set(conf)
+    rows = rundir.read_metrics(p)
+    assert [int(r["update"]) for r in rows] == [1, 2, 3, 4, 5, 6]
+    assert int(rows[-1]["env_steps"]) == 384
+    assert set(rundir.CSV_FIELDS) == set(rows[0])
+    assert np.isfinite(float(rows[-1]["loss"]))
+    assert list((p / "tb").glob("events.out.tfevents.*"))
+    assert rundir.Checkpoints(p).latest() == 6
+    assert sorted(int(d.name) for d in (p / "checkpoints").iterdir() if d.name.isdigit()) == [
+        2,
+        4,
+        6,
+    ]  # the last 3 kept
+    ev = json.loads((p / "eval.json").read_text())
+    assert ev["episodes"] == 3 and ev["policy"] == "greedy"
+    assert {"mean", "std"} <= set(ev["native_return"]) and "length" in ev
+    assert (p / "curve.png").read_bytes()[:4] == b"\x89PNG"
+
+    # A finished run is not retrained: it says so and reports its eval.
+    logs = []
+    again = T.train(cfg, log=logs.append, progress=False)
+    assert again.status == "already_done" and again.eval == ev
+    assert any("not retraining" in m for m in logs)
+
+
+def test_same_seed_same_result(tmp_path):
+    a = T.train(_cfg(tmp_path / "a", eval_episodes=0), log=_quiet, progress=False)
+    b = T.train(_cfg(tmp_path / "b", eval_episodes=0), log=_quiet, progress=False)
+    assert _numbers(rundir.read_metrics(a.path)) == _numbers(rundir.read_metrics(b.path))
+
+
+def test_config_mismatch_refused_unless_overwrite(tmp_path):
+    cfg = _cfg(tmp_path, eval_episodes=0)
+    T.train(cfg, log=_quiet, progress=False)
+    other = dataclasses.replace(cfg, rollout_steps=64, ppo=ppo.PPOConfig(lr=1e-3))
+    with pytest.raises(
+        C.ConfigError,
+        match=r"different config.*ppo\.lr: 0\.00025 -> 0\.001.*"
+        r"rollout_steps: 32 -> 64.*--overwrite",
+    ):
+        T.train(other, log=_quiet, progress=False)
+    out = T.train(dataclasses.replace(other, overwrite=True), log=_quiet, progress=False)
+    assert out.status == "finished"
+    assert rundir.read_config(out.path)["rollout_steps"] == 64
+
+
+def test_sigkill_then_resume_is_bit_identical(tmp_path):
+    # One worker process: when the trainer is killed, the worker sees its pipe close and shuts
+    # its simulators down.
+    args = [*SMALL, "--eval-episodes", "0", "--num-workers", "1"]
+    runs_a, runs_b = str(tmp_path / "a"), str(tmp_path / "b")
+    plain = _run_cli([*args, "--runs", runs_a], tmp_path)
+    assert plain.returncode == 0, plain.stderr
+    # Killed after update 3, i.e. after the checkpoint at 2 and one more metrics row.
+    killed = _run_cli([*args, "--runs", runs_b], tmp_path, {"VRBFN_FAULT": "kill@3"})
+    assert killed.returncode == -9
+    path_b = Path(runs_b).resolve() / "hgs" / "vrbfn" / "seed0"
+    assert len(rundir.read_metrics(path_b)) == 3
+    resumed = _run_cli([*args, "--runs", runs_b], tmp_path)
+    assert resumed.returncode == 0, resumed.stderr
+    assert "resuming from the checkpoint at update 2" in resumed.stdout
+    path_a = Path(runs_a).resolve() / "hgs" / "vrbfn" / "seed0"
+    cfg = _cfg(tmp_path)
+    state_a, meta_a = _final_params(path_a, cfg)
+    state_b, meta_b = _final_params(path_b, cfg)
+    jax.tree.map(np.testing.assert_array_equal, state_a, state_b)
+    assert meta_a == meta_b
+    assert _numbers(rundir.read_metrics(path_a)) == _numbers(rundir.read_metrics(path_b))
+
+
+def test_sigint_saves_and_says_how_to_resume(tmp_path):
+    args = [*SMALL, "--eval-episodes", "0", "--runs", str(tmp_path / "runs")]
+    out = _run_cli(args, tmp_path, {"VRBFN_FAULT": "sigint@3"})
+    assert out.returncode == 130, out.stderr
+    assert "checkpoint saved at update 3" in out.stdout and "again to resume" in out.stdout
+    assert "Traceback" not in out.stderr
+    done = _run_cli(args, tmp_path)
+    assert done.returncode == 0 and "resuming from the checkpoint at update 3" in done.stdout
+
+
+def test_nonfinite_loss_stops_and_keeps_last_checkpoint(tmp_path, monkeypatch):
+    real = ppo.make_learner
+
+    def poisoned(*a, **kw):
+        learner = real(*a, **kw)
+        calls = {"n": 0}
+
+        def update(state, batch, key):
+            calls["n"] += 1
+            if calls["n"] == 3:
+                batch = batch.replace(rewards=batch.rewards * np.nan)
+            return learner.update(state, batch, key)
+
+        return learner._replace(update=update)
+
+    monkeypatch.setattr(T.ppo, "make_learner", poisoned)
+    logs = []
+    out = T.train(_cfg(tmp_path), log=logs.append, progress=False)
+    assert out.status == "nonfinite"
+    assert any("non-finite loss at update 3" in m and "update 2" in m for m in logs)
+    assert rundir.Checkpoints(out.path).latest() == 2
+    assert not (out.path / "eval.json").exists()
+
+
+@pytest.mark.parametrize(
+    "args, match",
+    [
+        (["--env", "pong"], "unknown ENV 'pong'; valid: dtc, hgs, mwh, loc, reach"),
+        (["--method", "cnn"], "unknown METHOD 'cnn'; valid: vrbfn"),
+        (["--seed", "abc"], "--seed"),
+        (["--steps", "0"], "STEPS must be > 0"),
+        (["--eval-policy", "max"], "valid: greedy, sample"),
+    ],
+)
+def test_bad_arguments_exit_2_with_one_line(args, match, capsys):
+    assert cli.main(args) == 2
+    err = capsys.readouterr().err
+    assert match in err
+    assert len(err.strip().splitlines()) == 1, err
+    assert "Traceback" not in err
+
+
+def test_help_documents_fields(tmp_path):
+    out = _run_cli(["--help"], tmp_path)
+    assert out.returncode == 0
+    for flag in ("--env", "--seed", "--steps", "--eval-episodes", "--ppo.lr", "--vrbfn.num-fields"):
+        assert flag in out.stdout
