@@ -33,6 +33,7 @@ bench: $(STAMP)
 	$(PY) -m experiments.bench_extract
 	$(PY) -m experiments.bench_ppo
 	$(PY) -m experiments.bench_envs
+	$(PY) -m experiments.bench_train
 
 lint: $(STAMP)
 	$(PY) -m ruff format --check .

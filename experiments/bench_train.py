@@ -1,0 +1,107 @@
+"""Benchmark of the whole training pipeline on hgs: end-to-end env-steps/s and where time goes.
+
+Runs ``vrbfn_jax.train`` for a fixed number of steps (no evaluation) in a scratch run directory,
+then reads its metrics: simulation, acting (of which extraction, timed apart on the same batch
+size) and learning. The bare-engine throughput (a ``DoomGame`` loop with the same settings in the
+same number of processes) is measured in the same run as the baseline.
+Writes ``results/bench_train.json``.
+
+    python -m experiments.bench_train [--steps 102400]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import tempfile
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from experiments import bench_envs
+from experiments._bench import time_call, write_result
+from vrbfn_jax import config as C
+from vrbfn_jax import rundir
+from vrbfn_jax.methods import make_encoder
+from vrbfn_jax.train import train
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=102_400)
+    ap.add_argument("--env", default="hgs")
+    args = ap.parse_args(argv)
+    t_start = time.perf_counter()
+    scratch = tempfile.mkdtemp(prefix="bench_train_")
+    cfg = dataclasses.replace(
+        C.TrainConfig(), env=args.env, steps=args.steps, eval_episodes=0, runs=scratch
+    )
+    t0 = time.perf_counter()
+    out = train(cfg, log=lambda m: None, progress=False)
+    wall = time.perf_counter() - t0
+    rows = rundir.read_metrics(out.path)[1:]  # the first update includes compilation
+    col = lambda k: np.array([float(r[k]) for r in rows])
+    steps_timed = len(rows) * cfg.num_envs * cfg.rollout_steps
+    t_sim, t_act, t_learn = (
+        col("time_sim_s").sum(),
+        col("time_act_s").sum(),
+        col("time_learn_s").sum(),
+    )
+    loop_s = float(np.sum(cfg.num_envs * cfg.rollout_steps / col("steps_per_s")))
+
+    # Extraction alone, on the batch the loop extracts at every step.
+    enc = make_encoder(cfg.method, cfg.vrbfn)
+    fixed = enc.init(jax.random.key(0), (cfg.obs_size, cfg.obs_size, 3))
+    frames = jnp.asarray(
+        np.random.default_rng(0).integers(
+            0, 256, (cfg.num_envs, cfg.obs_size, cfg.obs_size, 3), dtype=np.uint8
+        )
+    )
+    feats = jax.jit(enc.features)
+    t_extract_call = time_call(lambda: feats(fixed, frames), reps=200)
+    t_extract = t_extract_call * len(rows) * cfg.rollout_steps
+
+    bare = bench_envs._bare(cfg.env, 8000, cfg.num_envs, cfg.num_workers)
+    sps = steps_timed / loop_s
+    figures = {
+        "settings": {
+            "env": cfg.env,
+            "steps": args.steps,
+            "num_envs": cfg.num_envs,
+            "num_workers": cfg.num_workers,
+            "rollout_steps": cfg.rollout_steps,
+        },
+        "end_to_end_steps_per_s": round(sps, 1),
+        "whole_run_wall_s": round(wall, 1),
+        "time_share": {
+            "simulation": round(t_sim / loop_s, 3),
+            "extraction": round(t_extract / loop_s, 3),
+            "acting_other": round((t_act - t_extract) / loop_s, 3),
+            "learning": round(t_learn / loop_s, 3),
+        },
+        "bare_engine_steps_per_s": round(bare, 1),
+        "ratio_to_bare_engine": round(sps / bare, 3),
+        "target": ">= 2000 env-steps/s end to end",
+    }
+    print(
+        f"training pipeline on {cfg.env}, {cfg.num_envs} envs in {cfg.num_workers} workers, "
+        f"{args.steps:,} steps"
+    )
+    print(f"  end to end        {sps:8.0f} env-steps/s  (target >= 2000)")
+    print(f"  bare engine       {bare:8.0f} env-steps/s  (ratio {figures['ratio_to_bare_engine']})")
+    for k, v in figures["time_share"].items():
+        print(f"  {k:<17} {100 * v:7.1f} %")
+    path = write_result(
+        "bench_train",
+        figures,
+        f"python -m experiments.bench_train --steps {args.steps}",
+        time.perf_counter() - t_start,
+    )
+    print(f"  wrote {path}")
+    return figures
+
+
+if __name__ == "__main__":
+    main()
