@@ -125,10 +125,10 @@ def test_same_seed_same_result(tmp_path):
 def test_config_mismatch_refused_unless_overwrite(tmp_path):
     cfg = _cfg(tmp_path, eval_episodes=0)
     T.train(cfg, log=_quiet, progress=False)
-    other = dataclasses.replace(cfg, rollout_steps=64, ppo=ppo.PPOConfig(lr=1e-3))
+    other = dataclasses.replace(cfg, rollout_steps=64, ppo=dataclasses.replace(cfg.ppo, lr=1e-3))
     with pytest.raises(
         C.ConfigError,
-        match=r"different config.*ppo\.lr: 0\.00025 -> 0\.001.*"
+        match=r"different config.*ppo\.lr: 0\.0003 -> 0\.001.*"
         r"rollout_steps: 32 -> 64.*--overwrite",
     ):
         T.train(other, log=_quiet, progress=False)

@@ -13,6 +13,7 @@ from vrbfn_jax.envs import ENV_IDS
 from vrbfn_jax.ppo import PPOConfig
 
 METHODS = ("vrbfn",)
+PIPELINE_PPO = {"lr": 3e-4, "epochs": 10, "num_minibatches": 16}
 EVAL_POLICIES = ("greedy", "sample")
 
 
@@ -65,8 +66,11 @@ class TrainConfig:
     """Start afresh in a run directory that holds a different config."""
     vrbfn: VRBFNConfig = dataclasses.field(default_factory=VRBFNConfig)
     """The extractor."""
-    ppo: PPOConfig = dataclasses.field(default_factory=PPOConfig)
-    """The learner."""
+    ppo: PPOConfig = dataclasses.field(default_factory=lambda: PPOConfig(**PIPELINE_PPO))
+    """The learner. The pipeline takes Stable-Baselines3's PPO defaults for the update size
+    (lr 3e-4, 10 epochs, minibatches of 64), not the Atari ones of ``PPOConfig``: on fixed
+    features an update is cheap, and on dtc's training curve (seed 0, 200k steps) they reached
+    a native return of 5.2 against 2.4."""
 
 
 class ConfigError(ValueError):
