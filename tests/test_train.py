@@ -115,6 +115,14 @@ def test_smoke_run_writes_every_artefact(tmp_path):
     assert again.status == "already_done" and again.eval == ev
     assert any("not retraining" in m for m in logs)
 
+    # Re-evaluation with the sampling policy, without retraining.
+    from experiments import evaluate as re_eval
+
+    args = [*SMALL, "--runs", str(tmp_path / "runs"), "--eval-policy", "sample"]
+    assert re_eval.main(args) == 0
+    ev_s = json.loads((p / "eval_sample.json").read_text())
+    assert ev_s["policy"] == "sample" and ev_s["episodes"] == 3
+
 
 def test_same_seed_same_result(tmp_path):
     a = T.train(_cfg(tmp_path / "a", eval_episodes=0), log=_quiet, progress=False)

@@ -142,8 +142,8 @@ def _format_eval(ev: dict) -> str:
     return text
 
 
-def run_eval(cfg, learner, state, fixed, k_loop, greedy_step, policy_step, log) -> dict:
-    """EVAL_EPISODES test episodes with the trained policy; writes eval.json."""
+def run_eval(cfg, state, fixed, k_loop, greedy_step, policy_step) -> dict:
+    """EVAL_EPISODES test episodes with the trained policy: the summary for eval.json."""
     k_eval = jax.random.fold_in(k_loop, 2)
     if cfg.eval_policy == "greedy":
         policy = lambda frames, t: greedy_step(state, fixed, bridge.to_device(frames))
@@ -247,7 +247,7 @@ def train(cfg: C.TrainConfig, log=print, progress: bool | None = None) -> Outcom
     ev = None
     if cfg.eval_episodes:
         log(f"evaluating: {cfg.eval_episodes} episodes, {cfg.eval_policy} policy ...")
-        ev = run_eval(cfg, learner, state, fixed, k_loop, greedy_step, policy_step, log)
+        ev = run_eval(cfg, state, fixed, k_loop, greedy_step, policy_step)
         log(f"eval: {_format_eval(ev)}")
     (path / "eval.json").write_text(json.dumps(ev or {"episodes": 0}, indent=2) + "\n")
     log(f"done: {path}")
