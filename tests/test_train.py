@@ -203,6 +203,15 @@ def test_nonfinite_loss_stops_and_keeps_last_checkpoint(tmp_path, monkeypatch):
     assert not (out.path / "eval.json").exists()
 
 
+def test_simulator_killed_mid_run_is_restarted_and_logged(tmp_path, monkeypatch):
+    monkeypatch.setenv("VRBFN_FAULT", "simkill@2")
+    with pytest.warns(UserWarning, match="simulator died"):
+        out = T.train(_cfg(tmp_path, eval_episodes=0), log=_quiet, progress=False)
+    assert out.status == "finished"
+    rows = rundir.read_metrics(out.path)
+    assert [int(r["restarts"]) for r in rows] == [0, 0, 1, 1, 1, 1]
+
+
 @pytest.mark.parametrize(
     "args, match",
     [

@@ -91,12 +91,22 @@ def _build(cfg: C.TrainConfig, obs_shape, action_space):
 
 
 def _inject_fault(update: int) -> None:
-    """Fault injection for the tests: ``VRBFN_FAULT=kill@3`` (SIGKILL) or ``sigint@2``."""
+    """Fault injection for the tests, after update N: ``VRBFN_FAULT=kill@N`` (SIGKILL to the
+    trainer), ``sigint@N`` (Ctrl-C) or ``simkill@N`` (SIGKILL to one ViZDoom simulator)."""
     spec = os.environ.get("VRBFN_FAULT")
-    if spec:
-        kind, at = spec.split("@")
-        if int(at) == update:
-            os.kill(os.getpid(), signal.SIGKILL if kind == "kill" else signal.SIGINT)
+    if not spec:
+        return
+    kind, at = spec.split("@")
+    if int(at) != update:
+        return
+    if kind == "simkill":
+        import psutil  # a dev dependency, needed only here
+
+        sims = [p for p in psutil.Process().children(recursive=True) if "vizdoom" in p.name()]
+        sims[0].kill()
+        psutil.wait_procs(sims[:1], timeout=5)
+    else:
+        os.kill(os.getpid(), signal.SIGKILL if kind == "kill" else signal.SIGINT)
 
 
 def _env_seed(cfg: C.TrainConfig, update: int) -> list[int]:
