@@ -130,7 +130,13 @@ def _plot_curve(path: Path, rows: list[dict], env: str) -> None:
         (axes[1], "native_return_mean", "episodic return (native)"),
     ):
         vals = np.array([float(r[key]) if r[key] not in ("", "nan") else np.nan for r in rows])
-        ax.plot(steps, vals, lw=0.8)
+        ax.plot(steps, vals, lw=0.6, alpha=0.35, label="per update")
+        k = max(1, len(vals) // 50)  # a running mean over 2% of the run
+        ok = np.isfinite(vals)
+        if ok.sum() > k:
+            smooth = np.convolve(vals[ok], np.ones(k) / k, mode="valid")
+            ax.plot(steps[ok][k - 1 :], smooth, lw=1.5, label=f"mean of {k} updates")
+        ax.legend(fontsize=8)
         ax.set_xlabel("env steps")
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
