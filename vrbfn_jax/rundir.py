@@ -19,7 +19,7 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
-from vrbfn_jax import __version__
+from vrbfn_jax import __version__, ppo
 from vrbfn_jax import config as C
 
 CSV_FIELDS = (
@@ -29,16 +29,7 @@ CSV_FIELDS = (
     "return_mean",
     "native_return_mean",
     "length_mean",
-    "loss",
-    "policy_loss",
-    "value_loss",
-    "entropy",
-    "approx_kl",
-    "clip_frac",
-    "grad_norm",
-    "lr",
-    "std",
-    "nonfinite",
+    *ppo.METRIC_NAMES,
     "steps_per_s",
     "time_sim_s",
     "time_act_s",
