@@ -2,8 +2,8 @@
 
 Runs ``vrbfn_jax.train`` for a fixed number of steps (no evaluation) in a scratch run directory,
 then reads its metrics: simulation, acting (of which extraction, timed apart on the same batch
-size) and learning. The bare-engine throughput (a ``DoomGame`` loop with the same settings in the
-same number of processes) is measured in the same run as the baseline.
+size) and learning. The bare-engine throughput (a ``DoomGame`` loop with the same settings, in
+one process per core) is measured in the same run as the baseline.
 Writes ``results/bench_train.json``.
 
     python -m experiments.bench_train [--steps 102400]
@@ -26,6 +26,9 @@ from vrbfn_jax import config as C
 from vrbfn_jax import rundir
 from vrbfn_jax.methods import make_encoder
 from vrbfn_jax.train import train
+
+# The bare-engine baseline: a DoomGame loop in one process per core.
+BARE_PROCESSES = 2
 
 
 def main(argv=None):
@@ -63,14 +66,14 @@ def main(argv=None):
     t_extract_call = time_call(lambda: feats(fixed, frames), reps=200)
     t_extract = t_extract_call * len(rows) * cfg.rollout_steps
 
-    bare = bench_envs._bare(cfg.env, 8000, cfg.num_envs, cfg.num_workers)
+    bare = bench_envs._bare(cfg.env, 8000, cfg.num_envs, BARE_PROCESSES)
     sps = steps_timed / loop_s
     figures = {
         "settings": {
             "env": cfg.env,
             "steps": args.steps,
             "num_envs": cfg.num_envs,
-            "num_workers": cfg.num_workers,
+            "num_workers": C.num_workers(cfg),
             "rollout_steps": cfg.rollout_steps,
         },
         "end_to_end_steps_per_s": round(sps, 1),
@@ -86,7 +89,8 @@ def main(argv=None):
         "target": ">= 2000 env-steps/s end to end",
     }
     print(
-        f"training pipeline on {cfg.env}, {cfg.num_envs} envs in {cfg.num_workers} workers, "
+        f"training pipeline on {cfg.env}, {cfg.num_envs} envs, {C.num_workers(cfg)} workers "
+        "(0: stepped from threads in the trainer), "
         f"{args.steps:,} steps"
     )
     print(f"  end to end        {sps:8.0f} env-steps/s  (target >= 2000)")

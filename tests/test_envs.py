@@ -1,6 +1,7 @@
 """Env contract tests for the five tasks, and the vector env."""
 
 import os
+import signal
 import time
 import warnings
 
@@ -120,12 +121,15 @@ def test_options_and_bad_input():
         envs.make("pong")
 
 
-@pytest.mark.parametrize("workers", [0, 2])
-def test_vector_env_matches_single_envs(workers):
+@pytest.mark.parametrize(("workers", "threads"), [(0, False), (0, True), (2, False), (2, True)])
+def test_vector_env_matches_single_envs(workers, threads):
+    """Stepped in order or at once from threads, in this process or in workers: the same
+    episodes as single envs with the same seeds, step for step."""
     n, steps = 4, 150
     rng = np.random.default_rng(0)
     actions = rng.integers(0, 4, (steps, n))
-    with VectorEnv("hgs", n, num_workers=workers, seed=7) as venv:
+    with VectorEnv("hgs", n, num_workers=workers, seed=7, threads=threads) as venv:
+        assert venv.threads is threads
         first = venv.reset()
         vec = [venv.step(a) for a in actions]
     singles = [envs.make("hgs") for _ in range(n)]
@@ -143,6 +147,26 @@ def test_vector_env_matches_single_envs(workers):
             np.testing.assert_array_equal(v_obs[i], obs)
         env.close()
     assert any(v[2].any() for v in vec), "no episode ended: the test checks nothing at resets"
+
+
+def test_simulators_survive_a_terminal_ctrl_c():
+    """A Ctrl-C at the terminal reaches the engine processes too (they share the trainer's
+    process group when envs step in-process); they ignore it, and the env steps on."""
+    psutil = pytest.importorskip("psutil")
+    before = {p.pid for p in psutil.Process().children()}
+    env = envs.make("hgs")
+    env.reset(seed=0)
+    sims = [p for p in psutil.Process().children() if p.pid not in before]
+    assert sims and all("vizdoom" in p.name().lower() for p in sims)
+    for p in sims:
+        p.send_signal(signal.SIGINT)
+    time.sleep(0.3)
+    for _ in range(20):
+        _, _, te, tr, _ = env.step(3)
+        if te or tr:
+            env.reset()
+    assert all(p.is_running() and p.status() != psutil.STATUS_ZOMBIE for p in sims)
+    env.close()
 
 
 def test_vector_env_restarts_killed_simulator():

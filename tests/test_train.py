@@ -45,9 +45,10 @@ def _quiet(msg):
     pass
 
 
-def _run_cli(args, tmp, env_extra=None):
+def _run_cli(args, tmp, env_extra=None, new_session=False):
     """Runs the CLI. Output goes through files: simulators that outlive a killed parent for a
-    moment would hold a pipe open."""
+    moment would hold a pipe open. ``new_session`` gives it a process group of its own, as a
+    terminal's foreground job has."""
     env = {**os.environ, **(env_extra or {})}
     tmp = Path(tmp)
     tmp.mkdir(parents=True, exist_ok=True)
@@ -59,6 +60,7 @@ def _run_cli(args, tmp, env_extra=None):
             cwd=ROOT,
             env=env,
             timeout=300,
+            start_new_session=new_session,
         )
         out.seek(0)
         err.seek(0)
@@ -177,6 +179,18 @@ def test_sigint_saves_and_says_how_to_resume(tmp_path):
     assert "Traceback" not in out.stderr
     done = _run_cli(args, tmp_path)
     assert done.returncode == 0 and "resuming from the checkpoint at update 3" in done.stdout
+
+
+def test_ctrl_c_at_the_terminal_spares_the_simulators(tmp_path):
+    """A terminal's Ctrl-C reaches the whole process group, ViZDoom's engine processes too
+    (they are the trainer's children when envs step in-process): only the trainer acts on it."""
+    args = [*SMALL, "--eval-episodes", "0", "--runs", str(tmp_path / "runs")]
+    out = _run_cli(args, tmp_path, {"VRBFN_FAULT": "groupint@3"}, new_session=True)
+    assert out.returncode == 130, out.stderr
+    assert "checkpoint saved at update 3" in out.stdout
+    assert "simulator died" not in out.stderr and "Traceback" not in out.stderr
+    rows = rundir.read_metrics(tmp_path / "runs" / "hgs" / "vrbfn" / "seed0")
+    assert [int(r["restarts"]) for r in rows] == [0, 0, 0]
 
 
 def test_nonfinite_loss_stops_and_keeps_last_checkpoint(tmp_path, monkeypatch):

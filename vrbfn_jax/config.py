@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from vrbfn_jax.envs import ENV_IDS
+from vrbfn_jax.envs import ENV_IDS, THREADED
 from vrbfn_jax.ppo import PPOConfig
 
 METHODS = ("vrbfn",)
@@ -51,8 +51,11 @@ class TrainConfig:
     """Root folder; the run lives in <runs>/<env>/<method>/seed<k>/."""
     num_envs: int = 8
     """Parallel envs."""
-    num_workers: int = 2
-    """Worker processes stepping the envs (one per core here)."""
+    num_workers: int | None = None
+    """Worker processes stepping the envs; 0 steps them in this process. Default: 0 for the
+    ViZDoom tasks, whose engines are processes of their own that threads here step at once
+    (faster than workers on 2 cores: no pipe round trip per step), and 2 for PyBullet, which
+    computes under the GIL (one worker per core)."""
     rollout_steps: int = 128
     """Steps per env between PPO updates (T); a batch is num_envs x rollout_steps."""
     obs_size: int = 64
@@ -92,10 +95,9 @@ def validate(cfg: TrainConfig) -> TrainConfig:
             raise ConfigError(f"{name.upper()} must be > 0, got {getattr(cfg, name)}")
     if cfg.eval_episodes < 0:
         raise ConfigError(f"EVAL_EPISODES must be >= 0, got {cfg.eval_episodes}")
-    if cfg.num_workers < 0 or (cfg.num_workers and cfg.num_envs % cfg.num_workers):
-        raise ConfigError(
-            f"num_workers={cfg.num_workers} must be 0 or divide num_envs={cfg.num_envs}"
-        )
+    workers = num_workers(cfg)
+    if workers < 0 or (workers and cfg.num_envs % workers):
+        raise ConfigError(f"num_workers={workers} must be 0 or divide num_envs={cfg.num_envs}")
     if (cfg.num_envs * cfg.rollout_steps) % cfg.ppo.num_minibatches:
         raise ConfigError(
             f"num_envs x rollout_steps = {cfg.num_envs * cfg.rollout_steps} must be divisible "
@@ -109,6 +111,13 @@ def validate(cfg: TrainConfig) -> TrainConfig:
             f"(num_envs x rollout_steps = {cfg.num_envs * cfg.rollout_steps})"
         )
     return cfg
+
+
+def num_workers(cfg: TrainConfig) -> int:
+    """The worker processes the run uses (``num_workers``, or the env's default)."""
+    if cfg.num_workers is not None:
+        return cfg.num_workers
+    return 0 if cfg.env in THREADED else 2
 
 
 def num_updates(cfg: TrainConfig) -> int:

@@ -92,7 +92,8 @@ def _build(cfg: C.TrainConfig, obs_shape, action_space):
 
 def _inject_fault(update: int) -> None:
     """Fault injection for the tests, after update N: ``VRBFN_FAULT=kill@N`` (SIGKILL to the
-    trainer), ``sigint@N`` (Ctrl-C) or ``simkill@N`` (SIGKILL to one ViZDoom simulator)."""
+    trainer), ``sigint@N`` (SIGINT to the trainer), ``groupint@N`` (SIGINT to its whole process
+    group, as a terminal's Ctrl-C) or ``simkill@N`` (SIGKILL to one ViZDoom simulator)."""
     spec = os.environ.get("VRBFN_FAULT")
     if not spec:
         return
@@ -105,6 +106,8 @@ def _inject_fault(update: int) -> None:
         sims = [p for p in psutil.Process().children(recursive=True) if "vizdoom" in p.name()]
         sims[0].kill()
         psutil.wait_procs(sims[:1], timeout=5)
+    elif kind == "groupint":
+        os.killpg(os.getpgrp(), signal.SIGINT)
     else:
         os.kill(os.getpid(), signal.SIGKILL if kind == "kill" else signal.SIGINT)
 
@@ -174,7 +177,7 @@ def run_eval(cfg, state, fixed, k_loop, greedy_step, policy_step) -> dict:
         cfg.seed,
         cfg.eval_episodes,
         cfg.num_envs,
-        cfg.num_workers,
+        C.num_workers(cfg),
         C.env_kwargs(cfg),
     )
     ev = {
@@ -296,7 +299,7 @@ def _loop(cfg, ctx: dict, log, progress) -> str:
     log_every = max(1, total // 20)
 
     venv = VectorEnv(
-        cfg.env, n, cfg.num_workers, seed=_env_seed(cfg, start), env_kwargs=ctx["env_kwargs"]
+        cfg.env, n, C.num_workers(cfg), seed=_env_seed(cfg, start), env_kwargs=ctx["env_kwargs"]
     )
     status = "finished"
 
@@ -321,10 +324,10 @@ def _loop(cfg, ctx: dict, log, progress) -> str:
                 for t in range(t_len):
                     step = u * t_len + t
                     t0 = time.perf_counter()
-                    action, logp, value, feats = policy_step(
-                        state, fixed, bridge.to_device(obs), k_act, jnp.int32(step)
+                    # One host transfer for the four outputs, not four synchronising ones.
+                    action, logp, value, feats = jax.device_get(
+                        policy_step(state, fixed, bridge.to_device(obs), k_act, np.int32(step))
                     )
-                    action = np.asarray(action)
                     t1 = time.perf_counter()
                     next_obs, reward, term, trunc, info = venv.step(action)
                     t2 = time.perf_counter()

@@ -24,6 +24,10 @@ _ENTRY = {
     "reach": ("vrbfn_jax.envs.bullet:ReachingEnv", {}),
 }
 
+# Envs whose step waits on a simulator outside the GIL (ViZDoom's engine processes), so that
+# threads step several at once. PyBullet computes in-process under the GIL.
+THREADED = ("dtc", "hgs", "mwh")
+
 for _short, _id in ENV_IDS.items():
     if _id not in gym.registry:
         _entry, _kwargs = _ENTRY[_short]
@@ -40,6 +44,12 @@ def env_id(name: str) -> str:
     raise ValueError(
         f"unknown env {name!r}; allowed: {', '.join(ENV_IDS)} (or {', '.join(ENV_IDS.values())})"
     )
+
+
+def short_name(name: str) -> str:
+    """A short name or a full id -> the short name (``hgs``)."""
+    full = env_id(name)
+    return next(k for k, v in ENV_IDS.items() if v == full)
 
 
 def make(name: str, **kwargs) -> gym.Env:

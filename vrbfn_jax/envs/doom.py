@@ -10,8 +10,11 @@ finished episode with no frame.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
+import signal
+import threading
 
 import gymnasium as gym
 import numpy as np
@@ -61,6 +64,23 @@ def parse_resolution(res) -> tuple[int, int]:
         allowed = ", ".join(f"{w}x{h}" for w, h in RESOLUTIONS)
         raise ValueError(f"render_resolution {res[0]}x{res[1]} not supported; allowed: {allowed}")
     return res
+
+
+@contextlib.contextmanager
+def _terminal_interrupts_ignored():
+    """Starts the engine process with SIGINT ignored (the setting is inherited across exec).
+
+    A Ctrl-C at the terminal goes to the whole foreground process group, engines included.
+    The trainer handles it (it saves a checkpoint and stops); the engines must not die of it.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield  # only the main thread may change signal handlers
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 class DoomEnv(gym.Env):
@@ -118,7 +138,8 @@ class DoomEnv(gym.Env):
         game.set_available_buttons([getattr(vzd.Button, b) for b in self.scenario.buttons])
         game.set_available_game_variables([vzd.GameVariable.KILLCOUNT])
         game.set_mode(vzd.Mode.PLAYER)
-        game.init()
+        with _terminal_interrupts_ignored():
+            game.init()
         self._game = game
 
     def _observe(self) -> np.ndarray:

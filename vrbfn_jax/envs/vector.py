@@ -36,13 +36,23 @@ def _env_seeds(seed, n: int) -> list[int]:
 
 
 class _Block:
-    """The envs of one worker, stepped in turn. Used in-process too (``num_workers=0``)."""
+    """The envs of one worker. Used in-process too (``num_workers=0``).
 
-    def __init__(self, name, kwargs, seeds, obs_view, final_view):
+    With ``threads``, the envs step at once on a thread pool. ViZDoom runs each game in an engine
+    process of its own and waits for it without the GIL, so one worker keeps several engines busy
+    instead of waking them one after another.
+    """
+
+    def __init__(self, name, kwargs, seeds, obs_view, final_view, threads=False):
         self.name, self.kwargs, self.seeds = name, kwargs, list(seeds)
         self.obs, self.final = obs_view, final_view
         self.envs = [_make(name, kwargs) for _ in seeds]
         self.rebuilds = 0
+        self._pool = None
+        if threads and len(self.envs) > 1:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(len(self.envs), thread_name_prefix="env")
 
     def reset(self, seeds=None):
         if seeds is not None:
@@ -58,39 +68,57 @@ class _Block:
         self.rebuilds += 1
         self.envs[i] = _make(self.name, self.kwargs)
         # A fresh seed, derived from the original one, so a rebuilt env doesn't replay episodes.
-        self.obs[i], _ = self.envs[i].reset(seed=_env_seeds(self.seeds[i] + self.rebuilds, 1)[0])
+        seed = _env_seeds(self.seeds[i] + self.rebuilds, 1)[0]
+        self.obs[i], _ = self.envs[i].reset(seed=seed)
         return f"env {i}: simulator died ({type(err).__name__}: {err}); rebuilt"
+
+    def _step_one(self, i, a):
+        """Steps env i; returns (reward, native, terminated, truncated, episode or None, error)."""
+        env = self.envs[i]
+        try:
+            obs, r, te, tr, info = env.step(int(a))
+        except ValueError:  # a bad action is the caller's error, not a dead simulator
+            raise
+        except Exception as err:  # noqa: BLE001 - any simulator failure
+            return 0.0, 0.0, False, True, None, err
+        episode = None
+        if te or tr:
+            self.final[i] = obs
+            episode = info.get("episode", {})
+            obs, _ = env.reset()
+        self.obs[i] = obs
+        return r, info.get("native_reward", r), te, tr, episode, None
 
     def step(self, actions):
         k = len(self.envs)
+        if len(actions) != k:
+            raise ValueError(f"expected {k} actions, got {len(actions)}")
+        if self._pool is None:
+            results = [self._step_one(i, a) for i, a in enumerate(actions)]
+        else:
+            results = list(self._pool.map(self._step_one, range(k), actions))
         reward, native = np.zeros(k, np.float32), np.zeros(k, np.float32)
         term, trunc = np.zeros(k, bool), np.zeros(k, bool)
         episodes, errors = [], []
-        for i, (env, a) in enumerate(zip(self.envs, actions, strict=True)):
-            try:
-                obs, r, te, tr, info = env.step(int(a))
-            except ValueError:  # a bad action is the caller's error, not a dead simulator
-                raise
-            except Exception as err:  # noqa: BLE001 - any simulator failure
+        for i, (r, nat, te, tr, episode, err) in enumerate(results):
+            if err is not None:  # rebuilt here, in order, so seeds don't depend on thread timing
                 self.final[i] = self.obs[i]
                 errors.append(self._rebuild(i, err))
                 trunc[i] = True
                 continue
-            reward[i], term[i], trunc[i] = r, te, tr
-            native[i] = info.get("native_reward", r)
-            if te or tr:
-                self.final[i] = obs
-                episodes.append((i, info.get("episode", {})))
-                obs, _ = env.reset()
-            self.obs[i] = obs
+            reward[i], native[i], term[i], trunc[i] = r, nat, te, tr
+            if episode is not None:
+                episodes.append((i, episode))
         return reward, native, term, trunc, episodes, errors
 
     def close(self):
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
         for env in self.envs:
             env.close()
 
 
-def _worker(conn, shm_name, shape, lo, hi, name, kwargs, seeds):
+def _worker(conn, shm_name, shape, lo, hi, name, kwargs, seeds, threads):
     # A session of its own: a Ctrl-C at the terminal goes to the trainer, which saves and stops
     # the workers itself, not to the workers and their simulators.
     os.setsid()
@@ -102,7 +130,7 @@ def _worker(conn, shm_name, shape, lo, hi, name, kwargs, seeds):
     buf = block = None
     try:
         buf = np.ndarray((2, *shape), np.uint8, buffer=shm.buf)
-        block = _Block(name, kwargs, seeds, buf[0, lo:hi], buf[1, lo:hi])
+        block = _Block(name, kwargs, seeds, buf[0, lo:hi], buf[1, lo:hi], threads)
         conn.send(("ok", None))
         while True:
             cmd, arg = conn.recv()
@@ -139,6 +167,8 @@ class VectorEnv:
       num_workers: worker processes (N must divide evenly); 0 steps everything in this process.
       seed: all env seeds derive from it (``np.random.SeedSequence``).
       env_kwargs: keyword arguments for ``gymnasium.make`` (``obs_size``, ``frame_skip``, ...).
+      threads: step each worker's envs at once on threads; by default on for the ViZDoom tasks
+        (``envs.THREADED``), whose engines run outside the GIL. Results do not depend on it.
 
     ``step(actions)`` returns ``(obs, reward, terminated, truncated, info)`` with ``obs``
     uint8[N, H, W, 3] (the next step's start frames), float32[N] rewards, bool[N] flags, and
@@ -147,7 +177,14 @@ class VectorEnv:
     """
 
     def __init__(
-        self, name, num_envs, num_workers=0, seed=0, env_kwargs=None, start_method="forkserver"
+        self,
+        name,
+        num_envs,
+        num_workers=0,
+        seed=0,
+        env_kwargs=None,
+        start_method="forkserver",
+        threads=None,
     ):
         import vrbfn_jax.envs as envs
 
@@ -158,6 +195,7 @@ class VectorEnv:
             raise ValueError(f"num_workers={num_workers} must be 0 or divide num_envs={num_envs}")
         self.name, self.kwargs = name, dict(env_kwargs or {})
         self.num_envs, self.num_workers = num_envs, num_workers
+        self.threads = envs.short_name(name) in envs.THREADED if threads is None else bool(threads)
         probe = _make(name, self.kwargs)
         self.single_observation_space = probe.observation_space
         self.single_action_space = probe.action_space
@@ -170,7 +208,9 @@ class VectorEnv:
         if num_workers == 0:
             self._shm = None
             self._buf = np.zeros((2, *self.obs_shape), np.uint8)
-            self._block = _Block(name, self.kwargs, self.seeds, self._buf[0], self._buf[1])
+            self._block = _Block(
+                name, self.kwargs, self.seeds, self._buf[0], self._buf[1], self.threads
+            )
             return
         self._ctx = mp.get_context(start_method)
         size = int(np.prod((2, *self.obs_shape)))
@@ -189,7 +229,17 @@ class VectorEnv:
         parent, child = self._ctx.Pipe()
         proc = self._ctx.Process(
             target=_worker,
-            args=(child, self._shm.name, self.obs_shape, lo, hi, self.name, self.kwargs, seeds),
+            args=(
+                child,
+                self._shm.name,
+                self.obs_shape,
+                lo,
+                hi,
+                self.name,
+                self.kwargs,
+                seeds,
+                self.threads,
+            ),
             daemon=True,
         )
         proc.start()
