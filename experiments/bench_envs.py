@@ -2,6 +2,8 @@
 
 The bare loop (ViZDoom's engine with the same settings and random actions, in the same number
 of processes, no resize) is the physical limit of this machine; it is timed in the same run.
+ViZDoom envs are also timed in-process (``num_workers=0``, stepped from threads), as the trainer
+runs them.
 Also times the PyBullet rendering with our renderer flags against the TinyRenderer defaults.
 Writes ``results/bench_envs.json``.
 
@@ -147,9 +149,12 @@ def main(argv=None):
             "single": _single(name, steps),
             "vector": _vector(name, steps, args.envs, args.workers),
         }
-        if name in ("dtc", "hgs", "mwh"):
+        if name in envs.THREADED:
+            # What the trainer uses for ViZDoom: in-process, stepped at once from threads.
+            row["in_process"] = _vector(name, steps, args.envs, 0)
             row["bare"] = _bare(name, steps, args.envs, args.workers)
             row["vector_to_bare"] = row["vector"] / row["bare"]
+            row["in_process_to_bare"] = row["in_process"] / row["bare"]
         rows[name] = {
             k: round(v, 3 if k.endswith("bare") and "_" in k else 1) for k, v in row.items()
         }
@@ -167,11 +172,18 @@ def main(argv=None):
         "reach_render_speedup": round(render["ours"] / render["default"], 2),
         "target": "vector >= 0.8 x bare (ViZDoom)",
     }
-    print(f"env-steps/s, random actions; vector = {args.envs} envs in {args.workers} workers")
-    print(f"  {'env':<7}{'single':>9}{'vector':>9}{'bare':>9}{'vec/bare':>10}")
+    print(
+        f"env-steps/s, random actions; vector = {args.envs} envs in {args.workers} workers, "
+        f"in-process = {args.envs} envs stepped from threads in this process"
+    )
+    head = f"  {'env':<7}{'single':>9}{'vector':>9}{'in-proc':>9}{'bare':>9}"
+    print(head + f"{'vec/bare':>10}{'in-proc/bare':>14}")
     for name, r in rows.items():
-        bare = f"{r['bare']:>9.0f}{r['vector_to_bare']:>10.2f}" if "bare" in r else ""
-        print(f"  {name:<7}{r['single']:>9.0f}{r['vector']:>9.0f}{bare}")
+        line = f"  {name:<7}{r['single']:>9.0f}{r['vector']:>9.0f}"
+        if "bare" in r:
+            line += f"{r['in_process']:>9.0f}{r['bare']:>9.0f}"
+            line += f"{r['vector_to_bare']:>10.2f}{r['in_process_to_bare']:>14.2f}"
+        print(line)
     print(
         f"  reach render fps: default {render['default']:.0f}, ours {render['ours']:.0f} "
         f"(x{figures['reach_render_speedup']})"

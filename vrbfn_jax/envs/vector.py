@@ -89,14 +89,24 @@ class _Block:
         self.obs[i] = obs
         return r, info.get("native_reward", r), te, tr, episode, None
 
-    def step(self, actions):
+    def start(self, actions):
+        """Starts a step: on the thread pool it runs while the caller does other work."""
         k = len(self.envs)
         if len(actions) != k:
             raise ValueError(f"expected {k} actions, got {len(actions)}")
         if self._pool is None:
-            results = [self._step_one(i, a) for i, a in enumerate(actions)]
+            return list(actions)
+        return [self._pool.submit(self._step_one, i, a) for i, a in enumerate(actions)]
+
+    def step(self, actions):
+        return self.finish(self.start(actions))
+
+    def finish(self, started):
+        k = len(self.envs)
+        if self._pool is None:
+            results = [self._step_one(i, a) for i, a in enumerate(started)]
         else:
-            results = list(self._pool.map(self._step_one, range(k), actions))
+            results = [f.result() for f in started]
         reward, native = np.zeros(k, np.float32), np.zeros(k, np.float32)
         term, trunc = np.zeros(k, bool), np.zeros(k, bool)
         episodes, errors = [], []
@@ -316,7 +326,7 @@ class VectorEnv:
     def step_async(self, actions):
         actions = self._check_actions(actions)
         if self.num_workers == 0:
-            self._pending = actions
+            self._pending = self._block.start(actions)
             return
         for w, conn in enumerate(self._conns):
             try:
@@ -329,7 +339,7 @@ class VectorEnv:
         if self._pending is None:
             raise RuntimeError("step_wait() without step_async()")
         if self.num_workers == 0:
-            parts = [self._block.step(self._pending)]
+            parts = [self._block.finish(self._pending)]
         else:
             parts = [self._recv(w) for w in range(self.num_workers)]
         self._pending = None
