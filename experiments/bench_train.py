@@ -1,18 +1,19 @@
 """Benchmark of the whole training pipeline on hgs: end-to-end env-steps/s and where time goes.
 
-Runs ``vrbfn_jax.train`` for a fixed number of steps (no evaluation) in a scratch run directory,
-then reads its metrics: simulation, acting (of which extraction, timed apart on the same batch
-size) and learning. The bare-engine throughput (a ``DoomGame`` loop with the same settings, in
-one process per core) is measured in the same run as the baseline.
-Writes ``results/bench_train.json``.
+Runs ``vrbfn_jax.train`` for a fixed number of steps (no evaluation) in scratch run directories,
+in the trainer's default mode and with 2 worker processes, alternated. From the metrics it
+reports simulation, acting (of which extraction, timed apart on the same batch size) and
+learning. The bare-engine throughput (a ``DoomGame`` loop with the same settings, one process
+per core) is measured in the same run as the baseline. Writes ``results/bench_train.json``.
 
-    python -m experiments.bench_train [--steps 102400]
+    python -m experiments.bench_train [--steps 51200] [--rounds 2]
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import shutil
 import tempfile
 import time
 
@@ -31,28 +32,51 @@ from vrbfn_jax.train import train
 BARE_PROCESSES = 2
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--steps", type=int, default=102_400)
-    ap.add_argument("--env", default="hgs")
-    args = ap.parse_args(argv)
-    t_start = time.perf_counter()
-    scratch = tempfile.mkdtemp(prefix="bench_train_")
-    cfg = dataclasses.replace(
-        C.TrainConfig(), env=args.env, steps=args.steps, eval_episodes=0, runs=scratch
-    )
+def _run(cfg):
+    """One training run in a scratch directory; its timed updates (the first compiles)."""
+    cfg = dataclasses.replace(cfg, runs=tempfile.mkdtemp(prefix="bench_train_"))
     t0 = time.perf_counter()
     out = train(cfg, log=lambda m: None, progress=False)
     wall = time.perf_counter() - t0
-    rows = rundir.read_metrics(out.path)[1:]  # the first update includes compilation
+    rows = rundir.read_metrics(out.path)[1:]
+    shutil.rmtree(cfg.runs, ignore_errors=True)
+    return rows, wall, cfg
+
+
+def _combine(runs):
+    rows = [r for run_rows, _, _ in runs for r in run_rows]
+    cfg = runs[0][2]
     col = lambda k: np.array([float(r[k]) for r in rows])
-    steps_timed = len(rows) * cfg.num_envs * cfg.rollout_steps
-    t_sim, t_act, t_learn = (
-        col("time_sim_s").sum(),
-        col("time_act_s").sum(),
-        col("time_learn_s").sum(),
-    )
-    loop_s = float(np.sum(cfg.num_envs * cfg.rollout_steps / col("steps_per_s")))
+    return {
+        "rows": rows,
+        "wall": sum(w for _, w, _ in runs),
+        "steps": len(rows) * cfg.num_envs * cfg.rollout_steps,
+        "loop_s": float(np.sum(cfg.num_envs * cfg.rollout_steps / col("steps_per_s"))),
+        "sim": col("time_sim_s").sum(),
+        "act": col("time_act_s").sum(),
+        "learn": col("time_learn_s").sum(),
+    }
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=51_200, help="steps per run")
+    ap.add_argument("--env", default="hgs")
+    ap.add_argument("--rounds", type=int, default=2, help="alternations of the two modes")
+    args = ap.parse_args(argv)
+    t_start = time.perf_counter()
+    cfg = dataclasses.replace(C.TrainConfig(), env=args.env, steps=args.steps, eval_episodes=0)
+    # The trainer's default (ViZDoom: envs stepped from threads in this process) against worker
+    # processes, alternated in the same run: this machine's speed drifts by +-20% over minutes.
+    modes = {"default": cfg, "workers": dataclasses.replace(cfg, num_workers=BARE_PROCESSES)}
+    timed = {m: [] for m in modes}
+    for _ in range(args.rounds):
+        for mode, mcfg in modes.items():
+            timed[mode].append(_run(mcfg))
+    res = {m: _combine(v) for m, v in timed.items()}
+    rows, wall = res["default"]["rows"], res["default"]["wall"]
+    steps_timed, loop_s = res["default"]["steps"], res["default"]["loop_s"]
+    t_sim, t_act, t_learn = res["default"]["sim"], res["default"]["act"], res["default"]["learn"]
 
     # Extraction alone, on the batch the loop extracts at every step.
     enc = make_encoder(cfg.method, cfg.vrbfn)
@@ -68,6 +92,7 @@ def main(argv=None):
 
     bare = bench_envs._bare(cfg.env, 8000, cfg.num_envs, BARE_PROCESSES)
     sps = steps_timed / loop_s
+    sps_workers = res["workers"]["steps"] / res["workers"]["loop_s"]
     figures = {
         "settings": {
             "env": cfg.env,
@@ -75,8 +100,11 @@ def main(argv=None):
             "num_envs": cfg.num_envs,
             "num_workers": C.num_workers(cfg),
             "rollout_steps": cfg.rollout_steps,
+            "rounds": args.rounds,
         },
         "end_to_end_steps_per_s": round(sps, 1),
+        "with_2_workers_steps_per_s": round(sps_workers, 1),
+        "default_to_2_workers": round(sps / sps_workers, 3),
         "whole_run_wall_s": round(wall, 1),
         "time_share": {
             "simulation": round(t_sim / loop_s, 3),
@@ -90,17 +118,20 @@ def main(argv=None):
     }
     print(
         f"training pipeline on {cfg.env}, {cfg.num_envs} envs, {C.num_workers(cfg)} workers "
-        "(0: stepped from threads in the trainer), "
-        f"{args.steps:,} steps"
+        f"(0: stepped from threads in the trainer), {args.rounds} x {args.steps:,} steps"
     )
     print(f"  end to end        {sps:8.0f} env-steps/s  (target >= 2000)")
+    print(
+        f"  with 2 workers    {sps_workers:8.0f} env-steps/s  "
+        f"(default / workers = {figures['default_to_2_workers']})"
+    )
     print(f"  bare engine       {bare:8.0f} env-steps/s  (ratio {figures['ratio_to_bare_engine']})")
     for k, v in figures["time_share"].items():
         print(f"  {k:<17} {100 * v:7.1f} %")
     path = write_result(
         "bench_train",
         figures,
-        f"python -m experiments.bench_train --steps {args.steps}",
+        f"python -m experiments.bench_train --steps {args.steps} --rounds {args.rounds}",
         time.perf_counter() - t_start,
     )
     print(f"  wrote {path}")
