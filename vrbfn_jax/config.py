@@ -62,6 +62,9 @@ class TrainConfig:
     """Side of the square RGB observation (paper: 64)."""
     frame_skip: int = 4
     """ViZDoom frame skip (paper: 4). Ignored by the PyBullet tasks."""
+    render_hud: bool = False
+    """ViZDoom: draw the status bar (health, ammo, face) into the frames. The scenarios' own
+    configs leave it off, and so does the default here. Ignored by the PyBullet tasks."""
     checkpoint_every: int = 100
     """Updates between checkpoints (about a minute at full speed here). Envs are re-seeded at
     each checkpoint, so that a run resumed from one replays the uninterrupted run exactly."""
@@ -128,6 +131,7 @@ def env_kwargs(cfg: TrainConfig) -> dict:
     kwargs = {"obs_size": cfg.obs_size}
     if cfg.env in ("dtc", "hgs", "mwh"):
         kwargs["frame_skip"] = cfg.frame_skip
+        kwargs["render_hud"] = cfg.render_hud
     return kwargs
 
 

@@ -103,6 +103,7 @@ class DoomEnv(gym.Env):
         render_resolution="160x120",
         frame_skip: int = 4,
         render_mode: str | None = None,
+        render_hud: bool = False,
     ):
         if scenario not in SCENARIOS:
             raise ValueError(f"unknown scenario {scenario!r}; allowed: {sorted(SCENARIOS)}")
@@ -114,6 +115,9 @@ class DoomEnv(gym.Env):
         self.obs_size = obs_size
         self.resolution = parse_resolution(render_resolution)
         self.frame_skip = frame_skip
+        if not isinstance(render_hud, bool):
+            raise ValueError(f"render_hud must be a bool, got {render_hud!r}")
+        self.render_hud = render_hud
         self.render_mode = render_mode
         self.max_steps = -(-TIME_LIMIT_TICS // frame_skip)  # 525 at frame skip 4
         n_buttons = len(self.scenario.buttons)
@@ -134,6 +138,7 @@ class DoomEnv(gym.Env):
         game.set_sound_enabled(False)
         game.set_screen_format(vzd.ScreenFormat.RGB24)
         game.set_screen_resolution(RESOLUTIONS[self.resolution])
+        game.set_render_hud(self.render_hud)
         game.set_episode_timeout(0)  # we count steps ourselves; see the module docstring
         game.set_available_buttons([getattr(vzd.Button, b) for b in self.scenario.buttons])
         game.set_available_game_variables([vzd.GameVariable.KILLCOUNT])
