@@ -121,6 +121,20 @@ def test_options_and_bad_input():
         envs.make("pong")
 
 
+def test_render_hud_draws_the_status_bar():
+    frames = {}
+    for hud in (False, True):
+        env = envs.make("hgs", render_hud=hud)
+        frames[hud], _ = env.reset(seed=0)
+        env.close()
+    diff = np.abs(frames[True].astype(int) - frames[False].astype(int)).sum(axis=(1, 2))
+    bar = 64 * 32 // 200  # Doom's status bar: the bottom 32 of 200 rows
+    # The view above it shrinks a little to make room, so it changes too, but less.
+    assert diff[-bar:].mean() > 2 * diff[:-bar].mean(), "no status bar in the bottom rows"
+    with pytest.raises(ValueError, match="render_hud must be a bool"):
+        envs.make("hgs", render_hud="yes")
+
+
 @pytest.mark.parametrize(("workers", "threads"), [(0, False), (0, True), (2, False), (2, True)])
 def test_vector_env_matches_single_envs(workers, threads):
     """Stepped in order or at once from threads, in this process or in workers: the same
