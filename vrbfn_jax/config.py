@@ -62,9 +62,11 @@ class TrainConfig:
     """Side of the square RGB observation (paper: 64)."""
     frame_skip: int = 4
     """ViZDoom frame skip (paper: 4). Ignored by the PyBullet tasks."""
-    render_hud: bool = False
-    """ViZDoom: draw the status bar (health, ammo, face) into the frames. The scenarios' own
-    configs leave it off, and so does the default here. Ignored by the PyBullet tasks."""
+    render_hud: bool = True
+    """ViZDoom: draw the status bar (health, ammo, face) into the frames, as the paper's remark
+    that the agent's life is "difficult to obtain on the screen" implies. The scenarios' own
+    configs leave it off; so does --no-render-hud. Off, hgs stays at random level: its health
+    is not on screen. Ignored by the PyBullet tasks."""
     checkpoint_every: int = 100
     """Updates between checkpoints (about a minute at full speed here). Envs are re-seeded at
     each checkpoint, so that a run resumed from one replays the uninterrupted run exactly."""

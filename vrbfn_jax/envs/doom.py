@@ -1,11 +1,16 @@
 """The paper's three ViZDoom scenarios as gymnasium envs, headless.
 
-Rules (paper, section 4.1): frame skip 4, 160x120 RGB24 rendering, bilinear resize to 64x64,
-the paper's rewards for training, the scenario's own ("native") reward in
-``info["native_reward"]``. ``terminated`` is true only on death (dtc, hgs) or on reaching the
+Rules (paper, section 4.1): frame skip 4, 160x120 RGB24 rendering with the status bar (HUD)
+drawn, bilinear resize to 64x64, the paper's rewards for training, the scenario's own
+("native") reward in ``info["native_reward"]``. ``terminated`` is true only on death (dtc, hgs) or on reaching the
 vest (mwh); the 2100-tic limit gives ``truncated`` with the real last frame. ViZDoom's own
 timeout is switched off and steps are counted here, because the engine reports a timeout as a
 finished episode with no frame.
+
+The HUD: the scenarios' own configs switch it off, but the paper says of hgs that the agent's
+life is "difficult to obtain on the screen" (section 6), which reads as drawn but small. With it
+off, hgs's health is invisible and PPO stays at random level; with it on, it reaches the paper's
+score (``results/README.md``). ``render_hud=False`` gives the scenarios' own rendering.
 """
 
 from __future__ import annotations
@@ -103,7 +108,7 @@ class DoomEnv(gym.Env):
         render_resolution="160x120",
         frame_skip: int = 4,
         render_mode: str | None = None,
-        render_hud: bool = False,
+        render_hud: bool = True,
     ):
         if scenario not in SCENARIOS:
             raise ValueError(f"unknown scenario {scenario!r}; allowed: {sorted(SCENARIOS)}")
