@@ -1,7 +1,8 @@
 """Benchmark of the five envs: alone, through the vector env, and against a bare DoomGame loop.
 
-The bare loop (ViZDoom's engine with the same settings and random actions, in the same number
-of processes, no resize) is the physical limit of this machine; it is timed in the same run.
+The bare loop (ViZDoom's engine with the env's settings, ``doom.new_game``, and random actions,
+in the same number of processes, no resize) is the physical limit of this machine; it is timed
+in the same run.
 ViZDoom envs are also timed in-process (``num_workers=0``, stepped from threads), as the trainer
 runs them.
 Also times the PyBullet rendering with our renderer flags against the TinyRenderer defaults.
@@ -22,6 +23,7 @@ import numpy as np
 
 from experiments._bench import write_result
 from vrbfn_jax import envs
+from vrbfn_jax.envs.doom import SCENARIOS, TIME_LIMIT_TICS, new_game
 from vrbfn_jax.envs.vector import VectorEnv
 
 NAMES = ["dtc", "hgs", "mwh", "loc", "reach"]
@@ -54,21 +56,11 @@ def _vector(name, steps, n, workers):
 
 
 def _bare_worker(scenario, games, steps, out):
-    import vizdoom as vzd
-
-    from vrbfn_jax.envs.doom import RESOLUTIONS, SCENARIOS
-
     sc = SCENARIOS[scenario]
     pool = []
     for g in range(games):
-        game = vzd.DoomGame()
-        game.load_config(os.path.join(vzd.scenarios_path, f"{sc.cfg}.cfg"))
-        game.set_window_visible(False)
-        game.set_sound_enabled(False)
-        game.set_screen_format(vzd.ScreenFormat.RGB24)
-        game.set_screen_resolution(RESOLUTIONS[(160, 120)])
+        game = new_game(sc)  # the env's own engine settings, HUD included
         game.set_seed(g)
-        game.init()
         game.new_episode()
         pool.append(game)
     k = len(sc.buttons)
@@ -78,7 +70,7 @@ def _bare_worker(scenario, games, steps, out):
     for _ in range(steps // games):
         for game in pool:
             game.make_action(acts[rng.integers(len(acts))], 4)
-            if game.is_episode_finished():
+            if game.is_episode_finished() or game.get_episode_time() >= TIME_LIMIT_TICS:
                 game.new_episode()
             else:
                 game.get_state().screen_buffer  # noqa: B018 - read the frame, as an agent would
@@ -144,12 +136,12 @@ def main(argv=None):
     os.chdir(tempfile.mkdtemp())  # vizdoom writes _vizdoom.ini into the working directory
     rows = {}
     for name in NAMES:
-        steps = args.steps if name in ("dtc", "hgs", "mwh") else args.bullet_steps
+        steps = args.steps if name in SCENARIOS else args.bullet_steps
         row = {
             "single": _single(name, steps),
             "vector": _vector(name, steps, args.envs, args.workers),
         }
-        if name in envs.THREADED:
+        if name in SCENARIOS:
             # What the trainer uses for ViZDoom: in-process, stepped at once from threads.
             row["in_process"] = _vector(name, steps, args.envs, 0)
             row["bare"] = _bare(name, steps, args.envs, args.workers)

@@ -2,10 +2,10 @@
 
 Rules (paper, section 4.1): frame skip 4, 160x120 RGB24 rendering with the status bar (HUD)
 drawn, bilinear resize to 64x64, the paper's rewards for training, the scenario's own
-("native") reward in ``info["native_reward"]``. ``terminated`` is true only on death (dtc, hgs) or on reaching the
-vest (mwh); the 2100-tic limit gives ``truncated`` with the real last frame. ViZDoom's own
-timeout is switched off and steps are counted here, because the engine reports a timeout as a
-finished episode with no frame.
+("native") reward in ``info["native_reward"]``. ``terminated`` is true only on death (dtc,
+hgs) or on reaching the vest (mwh); the 2100-tic limit gives ``truncated`` with the real last
+frame. ViZDoom's own timeout is switched off and steps are counted here, because the engine
+reports a timeout as a finished episode with no frame.
 
 The HUD: the scenarios' own configs switch it off, but the paper says of hgs that the agent's
 life is "difficult to obtain on the screen" (section 6), which reads as drawn but small. With it
@@ -88,6 +88,25 @@ def _terminal_interrupts_ignored():
         signal.signal(signal.SIGINT, previous)
 
 
+def new_game(scenario: Scenario, resolution=(160, 120), render_hud: bool = True) -> vzd.DoomGame:
+    """A started, headless ``DoomGame`` with this module's rules (see its docstring): what
+    :class:`DoomEnv` steps, and what the benchmarks' bare-engine loop steps too."""
+    game = vzd.DoomGame()
+    game.load_config(os.path.join(vzd.scenarios_path, f"{scenario.cfg}.cfg"))
+    game.set_window_visible(False)
+    game.set_sound_enabled(False)
+    game.set_screen_format(vzd.ScreenFormat.RGB24)
+    game.set_screen_resolution(RESOLUTIONS[tuple(resolution)])
+    game.set_render_hud(render_hud)
+    game.set_episode_timeout(0)  # we count steps ourselves; see the module docstring
+    game.set_available_buttons([getattr(vzd.Button, b) for b in scenario.buttons])
+    game.set_available_game_variables([vzd.GameVariable.KILLCOUNT])
+    game.set_mode(vzd.Mode.PLAYER)
+    with _terminal_interrupts_ignored():
+        game.init()
+    return game
+
+
 class DoomEnv(gym.Env):
     """One ViZDoom scenario. Observations uint8[obs_size, obs_size, 3]; Discrete(1 + buttons).
 
@@ -137,20 +156,7 @@ class DoomEnv(gym.Env):
     # -- engine ---------------------------------------------------------------------------------
 
     def _start(self):
-        game = vzd.DoomGame()
-        game.load_config(os.path.join(vzd.scenarios_path, f"{self.scenario.cfg}.cfg"))
-        game.set_window_visible(False)
-        game.set_sound_enabled(False)
-        game.set_screen_format(vzd.ScreenFormat.RGB24)
-        game.set_screen_resolution(RESOLUTIONS[self.resolution])
-        game.set_render_hud(self.render_hud)
-        game.set_episode_timeout(0)  # we count steps ourselves; see the module docstring
-        game.set_available_buttons([getattr(vzd.Button, b) for b in self.scenario.buttons])
-        game.set_available_game_variables([vzd.GameVariable.KILLCOUNT])
-        game.set_mode(vzd.Mode.PLAYER)
-        with _terminal_interrupts_ignored():
-            game.init()
-        self._game = game
+        self._game = new_game(self.scenario, self.resolution, self.render_hud)
 
     def _observe(self) -> np.ndarray:
         state = self._game.get_state()
