@@ -1,7 +1,14 @@
-"""``make exp``: train a VRBFN + PPO agent on one of the paper's five tasks, then evaluate it.
+"""``make exp``: train a VRBFN + PPO agent (or a baseline) on one of the paper's five tasks,
+then evaluate it.
 
-    python -m experiments.train --env hgs --seed 0 [--steps 1000000] [--eval-episodes 1000]
+    python -m experiments.train --env hgs --seed 0 [--method cnn] [--steps 1000000]
     python -m experiments.train --help        # every config field, documented
+
+Methods (paper, section 5): vrbfn; cnn and cnn_auto (trained end to end, cnn_auto with a
+reconstruction loss); auto (a pre-trained, frozen autoencoder); cnn_rdm (a random, frozen CNN);
+resnet (torchvision's ResNet18, ImageNet weights given by --resnet.weights); random (uniform
+random actions, no training). The PPO defaults of cnn and cnn_auto are the Atari ones (see
+--ppo.*).
 
 Exit status: 0 done (or already done), 1 stopped on a non-finite loss, 2 bad arguments,
 130 interrupted (a checkpoint was saved; run the same command again to resume).
@@ -23,15 +30,31 @@ def _one_line_tyro_error(text: str) -> str:
     return lines[1] if len(lines) > 1 else "could not parse the arguments; see --help"
 
 
-def parse(argv: list[str]) -> C.TrainConfig:
+def _method_of(argv: list[str]) -> str:
+    """The --method given (the last one wins, as in tyro), or the default."""
+    method = C.TrainConfig.method
+    for i, a in enumerate(argv):
+        if a == "--method" and i + 1 < len(argv):
+            method = argv[i + 1]
+        elif a.startswith("--method="):
+            method = a.split("=", 1)[1]
+    return method
+
+
+def parse(argv: list[str], description: str | None = None) -> C.TrainConfig:
+    """argv -> a validated config. The defaults depend on --method (see ``C.defaults``)."""
     import tyro
 
+    method = _method_of(argv)
+    if method not in C.METHODS:
+        raise C.ConfigError(f"unknown METHOD {method!r}; valid: {', '.join(C.METHODS)}")
+    base = C.defaults(method)
     if any(a in ("-h", "--help") for a in argv):
-        return tyro.cli(C.TrainConfig, args=argv, description=__doc__)
+        return tyro.cli(C.TrainConfig, args=argv, default=base, description=description or __doc__)
     err = io.StringIO()
     try:
         with contextlib.redirect_stderr(err), contextlib.redirect_stdout(err):
-            cfg = tyro.cli(C.TrainConfig, args=argv)
+            cfg = tyro.cli(C.TrainConfig, args=argv, default=base)
     except SystemExit as exc:
         if exc.code:
             raise C.ConfigError(_one_line_tyro_error(err.getvalue())) from None

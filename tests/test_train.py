@@ -70,12 +70,12 @@ def _run_cli(args, tmp, env_extra=None, new_session=False):
 def _final_params(path: Path, cfg: C.TrainConfig):
     """The actor and critic params of a run's last checkpoint."""
     probe = T.VectorEnv(cfg.env, 1, 0, env_kwargs=C.env_kwargs(cfg))
-    _, _, fixed, state, key, *_ = T._build(
-        cfg, probe.single_observation_space.shape, probe.single_action_space
-    )
+    agent = T.build_agent(cfg, probe.single_observation_space.shape, probe.single_action_space)
     probe.close()
     ck = rundir.Checkpoints(path)
-    tree, meta = ck.restore(ck.latest(), {"state": state, "fixed": fixed, "key": key})
+    tree, meta = ck.restore(
+        ck.latest(), {"state": agent.state, "fixed": agent.fixed, "key": agent.key}
+    )
     ck.close()
     return tree["state"], meta
 
@@ -230,7 +230,10 @@ def test_simulator_killed_mid_run_is_restarted_and_logged(tmp_path, monkeypatch)
     "args, match",
     [
         (["--env", "pong"], "unknown ENV 'pong'; valid: dtc, hgs, mwh, loc, reach"),
-        (["--method", "cnn"], "unknown METHOD 'cnn'; valid: vrbfn"),
+        (
+            ["--method", "cnnx"],
+            "unknown METHOD 'cnnx'; valid: vrbfn, cnn, cnn_auto, auto, cnn_rdm, resnet, random",
+        ),
         (["--seed", "abc"], "--seed"),
         (["--steps", "0"], "STEPS must be > 0"),
         (["--eval-policy", "max"], "valid: greedy, sample"),

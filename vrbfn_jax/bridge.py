@@ -22,14 +22,18 @@ def to_device(frames: np.ndarray) -> jax.Array:
 class RolloutBuffer:
     """Preallocated host arrays for T steps of N envs.
 
-    ``obs`` holds what the heads consume (features, float32[T, N, F]). ``next_values`` is filled
-    at :meth:`finish`: V(s_{t+1}) from the next step's value, or from the real final frame where
-    a time limit cut the episode.
+    ``obs`` holds what the learner consumes: features, float32[T, N, F], or for a trainable
+    encoder the frames, uint8[T, N, H, W, C] (``obs_shape`` and ``dtype``). ``next_values`` is
+    filled at :meth:`finish`: V(s_{t+1}) from the next step's value, or from the real final
+    frame where a time limit cut the episode.
     """
 
-    def __init__(self, t: int, n: int, obs_dim: int, action_shape: tuple[int, ...] = ()):
+    def __init__(
+        self, t: int, n: int, obs_shape, dtype=np.float32, action_shape: tuple[int, ...] = ()
+    ):
         self.t, self.n = t, n
-        self.obs = np.zeros((t, n, obs_dim), np.float32)
+        obs_shape = (obs_shape,) if isinstance(obs_shape, int) else tuple(obs_shape)
+        self.obs = np.zeros((t, n, *obs_shape), dtype)
         self.actions = np.zeros((t, n, *action_shape), np.int32 if not action_shape else np.float32)
         self.log_probs = np.zeros((t, n), np.float32)
         self.values = np.zeros((t + 1, n), np.float32)

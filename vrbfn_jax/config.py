@@ -8,13 +8,17 @@ paper: 64x64 RGB, frame skip 4, 334 fields x 3 colours = 1002 features, sigma_xy
 from __future__ import annotations
 
 import dataclasses
+import os
+from pathlib import Path
 
 from vrbfn_jax.envs import ENV_IDS, THREADED
 from vrbfn_jax.ppo import PPOConfig
 
-METHODS = ("vrbfn",)
+METHODS = ("vrbfn", "cnn", "cnn_auto", "auto", "cnn_rdm", "resnet", "random")
+TRAINABLE = ("cnn", "cnn_auto")
 PIPELINE_PPO = {"lr": 3e-4, "epochs": 10, "num_minibatches": 16}
 EVAL_POLICIES = ("greedy", "sample")
+RESNET_ENV_VAR = "VRBFN_RESNET_WEIGHTS"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -32,13 +36,62 @@ class VRBFNConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class CNNConfig:
+    """The paper's CNN-based baselines (section 5: methods I, II and V)."""
+
+    recon_coef: float = 1.0
+    """cnn_auto: weight of the reconstruction MSE (frames in [0, 1]) added to the PPO loss.
+    The paper gives none; 1 puts it on the scale of the policy loss."""
+    rdm_std: float = 0.1
+    """cnn_rdm: standard deviation of the N(0, std) conv weights, never trained (paper: 0.1)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class AutoConfig:
+    """auto: the autoencoder pre-trained on random-action frames, then frozen (method III).
+
+    Pretraining runs once per env, extractor seed and this config, cached in
+    ``<runs>/<env>/auto/pretrained/seed<seed>/``; every PPO seed reuses it."""
+
+    seed: int = 0
+    """Extractor seed: the frames gathered and the autoencoder's init. Not the PPO seed."""
+    frames: int = 200_000
+    """Frames gathered with uniform random actions (paper: 200k)."""
+    max_skip: int = 10
+    """Each frame follows a random action repeated 1..max_skip env steps (paper: 1 to 10)."""
+    epochs: int = 3
+    """Passes over the frames. The paper's 100k passes cannot run here; 3 passes (about 2,300
+    Adam steps) take the held-out loss to its plateau (see the saved loss curve)."""
+    batch_size: int = 256
+    """Minibatch (paper: 256)."""
+    lr: float = 1e-4
+    """Adam learning rate (paper: 1e-4)."""
+    latent: int = 512
+    """Size of the linear bottleneck: the heads' input (512 fits the paper's 131k)."""
+    heldout: float = 0.05
+    """Share of the frames kept out of training, for the held-out loss."""
+
+
+@dataclasses.dataclass(frozen=True)
+class ResNetConfig:
+    """resnet: torchvision's ResNet18 with ImageNet weights, frozen (method VI)."""
+
+    weights: str = ""
+    """A torchvision resnet18 ImageNet state dict as .safetensors; empty: the VRBFN_RESNET_WEIGHTS
+    env var. Make it with python -m experiments.convert_resnet resnet18.pth resnet18.safetensors."""
+
+    def weights_path(self) -> str:
+        return self.weights or os.environ.get(RESNET_ENV_VAR, "")
+
+
+@dataclasses.dataclass(frozen=True)
 class TrainConfig:
     """Train VRBFN + PPO on one of the paper's tasks, then evaluate it the paper's way."""
 
     env: str = "hgs"
     """Task: dtc, hgs, mwh, loc or reach."""
     method: str = "vrbfn"
-    """Feature extractor. vrbfn for now; the paper's baselines come later."""
+    """vrbfn, or a baseline of the paper: cnn, cnn_auto, auto, cnn_rdm, resnet, random."""
     seed: int = 0
     """The one seed: params, actions, minibatches and env seeds all derive from it."""
     steps: int = 1_000_000
@@ -73,16 +126,31 @@ class TrainConfig:
     overwrite: bool = False
     """Start afresh in a run directory that holds a different config."""
     vrbfn: VRBFNConfig = dataclasses.field(default_factory=VRBFNConfig)
-    """The extractor."""
+    """The VRBFN extractor."""
+    cnn: CNNConfig = dataclasses.field(default_factory=CNNConfig)
+    """cnn_auto and cnn_rdm."""
+    auto: AutoConfig = dataclasses.field(default_factory=AutoConfig)
+    """auto's pretraining."""
+    resnet: ResNetConfig = dataclasses.field(default_factory=ResNetConfig)
+    """resnet's weights."""
     ppo: PPOConfig = dataclasses.field(default_factory=lambda: PPOConfig(**PIPELINE_PPO))
-    """The learner. The pipeline takes Stable-Baselines3's PPO defaults for the update size
-    (lr 3e-4, 10 epochs, minibatches of 64), not the Atari ones of ``PPOConfig``: on fixed
-    features an update is cheap, and on dtc's training curve (seed 0, 200k steps) they reached
-    a native return of 5.2 against 2.4."""
+    """The learner. On fixed features the pipeline takes Stable-Baselines3's PPO defaults for
+    the update size (lr 3e-4, 10 epochs, minibatches of 64), not the Atari ones of
+    ``PPOConfig``: an update is cheap, and on dtc's training curve (seed 0, 200k steps) they
+    reached a native return of 5.2 against 2.4. The end-to-end methods (cnn, cnn_auto) default
+    to ``PPOConfig``'s CleanRL Atari values (lr 2.5e-4, 4 epochs, 4 minibatches), made for PPO
+    that trains a CNN on pixels, at 2.5x less compute per update than 10 epochs."""
 
 
 class ConfigError(ValueError):
     """A bad setting, reported as one line."""
+
+
+def defaults(method: str = "vrbfn") -> TrainConfig:
+    """The default config of a method: only the PPO update size depends on it."""
+    if method in TRAINABLE:
+        return TrainConfig(method=method, ppo=PPOConfig())
+    return TrainConfig(method=method)
 
 
 def validate(cfg: TrainConfig) -> TrainConfig:
@@ -110,6 +178,27 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         )
     if cfg.obs_size < 8:
         raise ConfigError(f"obs_size must be >= 8, got {cfg.obs_size}")
+    if cfg.method in ("cnn", "cnn_auto", "cnn_rdm", "auto") and cfg.obs_size < 36:
+        raise ConfigError(f"METHOD={cfg.method} needs obs_size >= 36, got {cfg.obs_size}")
+    if cfg.method == "auto":
+        a = cfg.auto
+        if a.frames < 2 or a.epochs < 1 or a.batch_size < 1 or a.max_skip < 1 or a.latent < 1:
+            raise ConfigError(
+                "auto: frames >= 2, epochs, batch_size, max_skip and latent >= 1 required"
+            )
+        if not 0 < a.heldout < 1 or a.lr <= 0:
+            raise ConfigError(f"auto: heldout in (0, 1) and lr > 0 required, got {a}")
+    if cfg.method == "resnet":
+        weights = cfg.resnet.weights_path()
+        if not weights or not Path(weights).is_file():
+            where = f"{weights!r} is not a file" if weights else "no weights given"
+            raise ConfigError(
+                f"METHOD=resnet needs torchvision's ImageNet resnet18 weights ({where}): "
+                "python -m experiments.convert_resnet resnet18.pth resnet18.safetensors, then "
+                f"--resnet.weights resnet18.safetensors or {RESNET_ENV_VAR}=resnet18.safetensors"
+            )
+        # The run records the file it used, wherever the path came from.
+        cfg = dataclasses.replace(cfg, resnet=ResNetConfig(str(Path(weights).resolve())))
     if cfg.steps < cfg.num_envs * cfg.rollout_steps:
         raise ConfigError(
             f"STEPS={cfg.steps} is less than one rollout "

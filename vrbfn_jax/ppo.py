@@ -4,7 +4,9 @@ Place in the data flow: the host loop calls ``act`` once per env step on the bat
 fills a :class:`Batch` of ``[T, B]`` arrays, then calls ``update(state, batch, key)`` once per
 rollout. ``update`` runs GAE and ``epochs x minibatches`` Adam steps under ``lax.scan``, as one
 compiled program. Everything fixed (VRBFN masks, frozen encoders) stays outside
-:class:`TrainState`: the features arrive already extracted.
+:class:`TrainState`: the features arrive already extracted. A *trainable* encoder (the paper's
+CNN and CNNauto) is the learner's ``trunk``: a Flax module ``obs -> (latent, aux_loss)`` whose
+params sit in the train state and the optimiser beside the heads', so that ``obs`` are frames.
 
     learner = make_learner(PPOConfig(), ActionSpec("discrete", 4), num_updates=1000)
     state   = learner.init(key, obs_shape=(1002,))
@@ -18,6 +20,7 @@ import dataclasses
 from collections.abc import Callable
 from typing import NamedTuple
 
+import flax.linen as nn
 import flax.struct
 import jax
 import jax.numpy as jnp
@@ -97,7 +100,7 @@ class TrainState:
 
     Attributes:
       actor_params, critic_params: Flax params of the two heads.
-      opt_state: the optax state over ``{"actor": ..., "critic": ...}``.
+      opt_state: the optax state over ``{"actor": ..., "critic": ...}`` (and ``"trunk"``).
       update_step: int32[], updates done so far (drives the std schedule).
       env_steps: int32[], environment steps consumed so far.
     """
@@ -107,6 +110,8 @@ class TrainState:
     opt_state: optax.OptState
     update_step: jax.Array
     env_steps: jax.Array
+    trunk_params: dict = flax.struct.field(default_factory=dict)
+    """The trainable encoder's Flax params; ``{}`` when the features arrive extracted."""
 
 
 @flax.struct.dataclass
@@ -114,7 +119,7 @@ class Batch:
     """One rollout of T steps from B envs. ``obs`` are the features the heads consume.
 
     Attributes:
-      obs: float32[T, B, ...], the observation (features) at step t.
+      obs: float32[T, B, F] features, or uint8[T, B, H, W, C] frames for a learner with a trunk.
       actions: int32[T, B] (discrete) or float32[T, B, n] (continuous).
       log_probs: float32[T, B], log pi_old(a_t | s_t).
       values: float32[T, B], V_old(s_t).
@@ -235,12 +240,25 @@ METRIC_NAMES = (
     "grad_norm",
     "lr",
     "std",
+    "recon_loss",
     "nonfinite",
 )
 
 
-def make_learner(config: PPOConfig, spec: ActionSpec, num_updates: int) -> Learner:
-    """Builds the PPO functions. ``num_updates`` is the length of the lr and std schedules."""
+def make_learner(
+    config: PPOConfig,
+    spec: ActionSpec,
+    num_updates: int,
+    trunk: nn.Module | None = None,
+    aux_coef: float = 0.0,
+) -> Learner:
+    """Builds the PPO functions. ``num_updates`` is the length of the lr and std schedules.
+
+    ``trunk``: an optional trainable encoder, ``trunk.apply(params, obs) -> (latent [B, L],
+    aux_loss [])``, trained by the PPO loss plus ``aux_coef * aux_loss`` (CNNauto's
+    reconstruction). Its ``reconstructs`` attribute says whether ``aux_loss`` is a
+    reconstruction loss, logged as ``recon_loss`` (NaN otherwise).
+    """
     if num_updates < 1:
         raise ValueError(f"num_updates must be >= 1, got {num_updates}")
     if spec.kind not in ("discrete", "continuous") or spec.n < 1:
@@ -258,34 +276,53 @@ def make_learner(config: PPOConfig, spec: ActionSpec, num_updates: int) -> Learn
         frac = jnp.clip(update_step / max(num_updates - 1, 1), 0.0, 1.0)
         return jnp.float32(cfg.std_start) + frac * jnp.float32(cfg.std_end - cfg.std_start)
 
-    def init(key: jax.Array, obs_shape: tuple[int, ...]) -> TrainState:
+    reconstructs = bool(getattr(trunk, "reconstructs", False))
+
+    def embed(trunk_params, obs):
+        """obs -> (the heads' input, aux loss): the trunk's latent, or the features as given."""
+        if trunk is None:
+            return obs, jnp.zeros((), jnp.float32)
+        return trunk.apply(trunk_params, obs)
+
+    def init(key: jax.Array, obs_shape: tuple[int, ...], obs_dtype=jnp.float32) -> TrainState:
         k_a, k_c = jax.random.split(key)
-        dummy = jnp.zeros((1, *obs_shape), jnp.float32)
+        dummy = jnp.zeros((1, *obs_shape), obs_dtype)
+        params = {}
+        if trunk is not None:
+            trunk_params = trunk.init(jax.random.fold_in(key, 2), dummy)
+            dummy = trunk.apply(trunk_params, dummy)[0]
+            params["trunk"] = trunk_params
         actor_params = net.actor.init(k_a, dummy)
         critic_params = net.critic.init(k_c, dummy)
-        opt_state = tx.init({"actor": actor_params, "critic": critic_params})
+        opt_state = tx.init({"actor": actor_params, "critic": critic_params, **params})
         zero = jnp.zeros((), jnp.int32)
-        return TrainState(actor_params, critic_params, opt_state, zero, zero)
+        return TrainState(
+            actor_params, critic_params, opt_state, zero, zero, params.get("trunk", {})
+        )
 
     @jax.jit
     def act(state: TrainState, obs: jax.Array, key: jax.Array):
-        out = net.actor.apply(state.actor_params, obs)
+        x, _ = embed(state.trunk_params, obs)
+        out = net.actor.apply(state.actor_params, x)
         std = std_fn(state.update_step)
         action = nets.sample(spec, out, std, key)
-        value = net.critic.apply(state.critic_params, obs)[..., 0]
+        value = net.critic.apply(state.critic_params, x)[..., 0]
         return action, nets.log_prob(spec, out, std, action), value
 
     @jax.jit
     def act_greedy(state: TrainState, obs: jax.Array):
-        return nets.mode(spec, net.actor.apply(state.actor_params, obs))
+        x, _ = embed(state.trunk_params, obs)
+        return nets.mode(spec, net.actor.apply(state.actor_params, x))
 
     @jax.jit
     def value(state: TrainState, obs: jax.Array):
-        return net.critic.apply(state.critic_params, obs)[..., 0]
+        x, _ = embed(state.trunk_params, obs)
+        return net.critic.apply(state.critic_params, x)[..., 0]
 
     def loss_fn(params, mb, std):
-        out = net.actor.apply(params["actor"], mb["obs"])
-        v = net.critic.apply(params["critic"], mb["obs"])[..., 0]
+        x, aux_loss = embed(params.get("trunk"), mb["obs"])
+        out = net.actor.apply(params["actor"], x)
+        v = net.critic.apply(params["critic"], x)[..., 0]
         logp = nets.log_prob(spec, out, std, mb["actions"])
         log_ratio = logp - mb["log_probs"]
         ratio = jnp.exp(log_ratio)
@@ -302,7 +339,10 @@ def make_learner(config: PPOConfig, spec: ActionSpec, num_updates: int) -> Learn
         v_loss = 0.5 * v_loss.mean()
         ent = nets.entropy(spec, out, std).mean()
         loss = pg_loss - cfg.ent_coef * ent + cfg.vf_coef * v_loss
+        if trunk is not None and aux_coef:
+            loss = loss + aux_coef * aux_loss
         aux = {
+            "recon_loss": aux_loss if reconstructs else jnp.float32(jnp.nan),
             "policy_loss": pg_loss,
             "value_loss": v_loss,
             "entropy": ent,
@@ -340,7 +380,8 @@ def make_learner(config: PPOConfig, spec: ActionSpec, num_updates: int) -> Learn
             jnp.float32(cfg.gae_lambda),
         )
         flat = {
-            "obs": batch.obs.astype(jnp.float32),
+            # Frames stay uint8 (4x less to shuffle); the trunk converts them.
+            "obs": batch.obs if trunk is not None else batch.obs.astype(jnp.float32),
             "actions": batch.actions,
             "log_probs": batch.log_probs.astype(jnp.float32),
             "values": batch.values.astype(jnp.float32),
@@ -359,17 +400,21 @@ def make_learner(config: PPOConfig, spec: ActionSpec, num_updates: int) -> Learn
             return jax.lax.scan(minibatch_step, carry, mbs)
 
         params = {"actor": state.actor_params, "critic": state.critic_params}
+        if trunk is not None:
+            params["trunk"] = state.trunk_params
         (params, opt_state, _), metrics = jax.lax.scan(
             epoch, (params, state.opt_state, std), jax.random.split(key, cfg.epochs)
         )
         metrics = jax.tree.map(jnp.mean, metrics)
         ok = metrics["nonfinite"] == 0
+        # recon_loss is NaN by design where nothing is reconstructed: not a failure.
         metrics["nonfinite"] = (~ok).astype(jnp.float32)
         metrics["std"] = std
         metrics["lr"] = jnp.asarray(lr_fn(state.update_step * cfg.epochs * cfg.num_minibatches))
         new_state = state.replace(
             actor_params=params["actor"],
             critic_params=params["critic"],
+            trunk_params=params.get("trunk", {}),
             opt_state=opt_state,
             update_step=state.update_step + 1,
             env_steps=state.env_steps + n,

@@ -117,7 +117,8 @@ def read_metrics(path: Path) -> list[dict]:
 
 
 class Checkpoints:
-    """Orbax checkpoints of ``{"state", "fixed", "key"}`` plus JSON counters, by update."""
+    """Orbax checkpoints of a pytree (the trainer's ``{"state", "fixed", "key"}``) plus JSON
+    counters, by update. A typed PRNG ``key`` entry is stored as its raw data."""
 
     def __init__(self, path: Path, keep: int = 3):
         self.dir = (path / "checkpoints").resolve()  # Orbax refuses relative paths
@@ -128,7 +129,8 @@ class Checkpoints:
         return self._mgr.latest_step()
 
     def save(self, update: int, tree, meta: dict) -> None:
-        tree = {**tree, "key": jax.random.key_data(tree["key"])}
+        if "key" in tree:
+            tree = {**tree, "key": jax.random.key_data(tree["key"])}
         self._mgr.save(
             update,
             args=ocp.args.Composite(
@@ -138,7 +140,8 @@ class Checkpoints:
         self._mgr.wait_until_finished()
 
     def restore(self, update: int, like) -> tuple[dict, dict]:
-        like = {**like, "key": jax.random.key_data(like["key"])}
+        if "key" in like:
+            like = {**like, "key": jax.random.key_data(like["key"])}
         abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like)
         out = self._mgr.restore(
             update,
@@ -147,7 +150,8 @@ class Checkpoints:
             ),
         )
         tree = dict(out["state"])
-        tree["key"] = jax.random.wrap_key_data(np.asarray(tree["key"]))
+        if "key" in tree:
+            tree["key"] = jax.random.wrap_key_data(np.asarray(tree["key"]))
         return tree, dict(out["meta"])
 
     def close(self) -> None:

@@ -15,12 +15,14 @@ one jitted ``update``. Everything random derives from ``cfg.seed``:
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
 import signal
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import NamedTuple
 
@@ -28,11 +30,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vrbfn_jax import bridge, evaluate, ppo, rundir
+from vrbfn_jax import bridge, evaluate, methods, ppo, rundir
 from vrbfn_jax import config as C
 from vrbfn_jax import networks as nets
 from vrbfn_jax.envs.vector import VectorEnv
-from vrbfn_jax.methods import make_encoder
 
 
 class Outcome(NamedTuple):
@@ -65,29 +66,67 @@ class _Interrupt:
             signal.signal(signal.SIGINT, self._previous)
 
 
-def _build(cfg: C.TrainConfig, obs_shape, action_space):
-    encoder = make_encoder(cfg.method, cfg.vrbfn)
+class Agent(NamedTuple):
+    """One run's agent, built from its config: the method, the learner and their jitted steps.
+
+    Attributes:
+      method: the :class:`~vrbfn_jax.methods.Method` (what the buffer holds, what trains).
+      learner: PPO's pure functions.
+      fixed: the frozen extractor's params (``{}`` for a trainable method).
+      state: the initial :class:`~vrbfn_jax.ppo.TrainState`.
+      key: the loop key (actions, updates, evaluation).
+      inputs: shape and dtype of what the buffer holds per env step (features or frames).
+      policy_step: ``(state, fixed, frames, key, step) -> (action, log_prob, value, inputs)``.
+      value_of: ``(state, fixed, frames) -> value``.
+      greedy_step: ``(state, fixed, frames) -> action``.
+    """
+
+    method: methods.Method
+    learner: ppo.Learner
+    fixed: dict
+    state: ppo.TrainState
+    key: jax.Array
+    inputs: jax.ShapeDtypeStruct
+    policy_step: Callable
+    value_of: Callable
+    greedy_step: Callable
+
+
+def build_agent(cfg: C.TrainConfig, obs_shape, action_space) -> Agent:
+    method = methods.make_method(cfg)
     spec = nets.ActionSpec.of(action_space)
-    learner = ppo.make_learner(cfg.ppo, spec, C.num_updates(cfg))
+    learner = ppo.make_learner(
+        cfg.ppo, spec, C.num_updates(cfg), trunk=method.trunk, aux_coef=method.aux_coef
+    )
     k_enc, k_init, k_loop = jax.random.split(jax.random.key(cfg.seed), 3)
-    fixed = encoder.init(k_enc, obs_shape)
-    state = learner.init(k_init, (encoder.feature_dim(fixed),))
+    fixed = method.init(k_enc, obs_shape)
+    inputs = methods.input_spec(method, fixed, obs_shape)
+    state = learner.init(k_init, inputs.shape, inputs.dtype)
 
     @jax.jit
     def policy_step(state, fixed, frames, key, step):
-        feats = encoder.features(fixed, frames)
-        action, log_prob, value = learner.act(state, feats, jax.random.fold_in(key, step))
-        return action, log_prob, value, feats
+        x = method.features(fixed, frames)
+        action, log_prob, value = learner.act(state, x, jax.random.fold_in(key, step))
+        return action, log_prob, value, x
 
     @jax.jit
     def value_of(state, fixed, frames):
-        return learner.value(state, encoder.features(fixed, frames))
+        return learner.value(state, method.features(fixed, frames))
 
     @jax.jit
     def greedy_step(state, fixed, frames):
-        return learner.act_greedy(state, encoder.features(fixed, frames))
+        return learner.act_greedy(state, method.features(fixed, frames))
 
-    return encoder, learner, fixed, state, k_loop, policy_step, value_of, greedy_step
+    return Agent(method, learner, fixed, state, k_loop, inputs, policy_step, value_of, greedy_step)
+
+
+def trainable_params(state: ppo.TrainState) -> dict[str, int]:
+    """Trainable parameter counts: actor, critic and trunk (the trained encoder, if any)."""
+    return {
+        "actor": nets.param_count(state.actor_params),
+        "critic": nets.param_count(state.critic_params),
+        "trunk": nets.param_count(state.trunk_params),
+    }
 
 
 def _inject_fault(update: int) -> None:
@@ -120,7 +159,7 @@ def _mean(xs):
     return float(np.mean(xs)) if xs else float("nan")
 
 
-def _plot_curve(path: Path, rows: list[dict], env: str) -> None:
+def _plot_curve(path: Path, rows: list[dict], cfg: C.TrainConfig) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -143,7 +182,7 @@ def _plot_curve(path: Path, rows: list[dict], env: str) -> None:
         ax.set_xlabel("env steps")
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
-    fig.suptitle(f"{env}: VRBFN + PPO, training")
+    fig.suptitle(f"{cfg.env}: {cfg.method} + PPO, training")
     fig.tight_layout()
     fig.savefig(path / "curve.png", dpi=110)
     plt.close(fig)
@@ -161,15 +200,8 @@ def _format_eval(ev: dict) -> str:
     return text
 
 
-def run_eval(cfg, state, fixed, k_loop, greedy_step, policy_step) -> dict:
-    """EVAL_EPISODES test episodes with the trained policy: the summary for eval.json."""
-    k_eval = jax.random.fold_in(k_loop, 2)
-    if cfg.eval_policy == "greedy":
-        policy = lambda frames, t: greedy_step(state, fixed, bridge.to_device(frames))
-    else:
-        policy = lambda frames, t: policy_step(
-            state, fixed, bridge.to_device(frames), k_eval, jnp.int32(t)
-        )[0]
+def _test_episodes(cfg: C.TrainConfig, policy) -> dict:
+    """EVAL_EPISODES test episodes of ``policy(frames, t) -> actions``: eval.json's summary."""
     t0 = time.perf_counter()
     episodes = evaluate.run_episodes(
         policy,
@@ -180,13 +212,42 @@ def run_eval(cfg, state, fixed, k_loop, greedy_step, policy_step) -> dict:
         C.num_workers(cfg),
         C.env_kwargs(cfg),
     )
-    ev = {
+    return {
         "policy": cfg.eval_policy,
         "seeds": f"SeedSequence([{cfg.seed}, {evaluate.EVAL_BRANCH}]) (training: [seed, 0, u])",
         **evaluate.summarise(episodes, with_success=cfg.env in ("loc", "reach")),
         "wall_s": round(time.perf_counter() - t0, 1),
     }
-    return ev
+
+
+def run_eval(cfg: C.TrainConfig, agent: Agent, state, fixed, key) -> dict:
+    """Test episodes with the trained policy (greedy or sampled, as ``cfg.eval_policy``)."""
+    k_eval = jax.random.fold_in(key, 2)
+    if cfg.eval_policy == "greedy":
+        policy = lambda frames, t: agent.greedy_step(state, fixed, bridge.to_device(frames))
+    else:
+        policy = lambda frames, t: agent.policy_step(
+            state, fixed, bridge.to_device(frames), k_eval, jnp.int32(t)
+        )[0]
+    return _test_episodes(cfg, policy)
+
+
+def random_policy(action_space, seed: int):
+    """Uniform random actions over ``action_space``, from their own seed branch:
+    ``policy(frames[N, ...], t) -> actions[N]``."""
+    import gymnasium as gym
+
+    rng = np.random.default_rng(np.random.SeedSequence([seed, evaluate.EVAL_BRANCH, 1]))
+    if isinstance(action_space, gym.spaces.Discrete):
+        return lambda frames, t: rng.integers(0, action_space.n, len(frames))
+    low, high = action_space.low, action_space.high
+    return lambda frames, t: rng.uniform(low, high, (len(frames), *low.shape)).astype(low.dtype)
+
+
+def _finish(path: Path, ev: dict | None, log) -> Outcome:
+    (path / "eval.json").write_text(json.dumps(ev or {"episodes": 0}, indent=2) + "\n")
+    log(f"done: {path}")
+    return Outcome("finished", path, ev)
 
 
 def train(cfg: C.TrainConfig, log=print, progress: bool | None = None) -> Outcome:
@@ -207,91 +268,102 @@ def train(cfg: C.TrainConfig, log=print, progress: bool | None = None) -> Outcom
         elif (path / "eval.json").exists():
             ev = json.loads((path / "eval.json").read_text())
             log(f"{path} is already trained and evaluated; not retraining.")
-            log(f"eval: {_format_eval(ev)}")
+            if ev.get("episodes"):
+                log(f"eval: {_format_eval(ev)}")
             return Outcome("already_done", path, ev)
-    rundir.write_config(path, cfg)
 
     env_kwargs = C.env_kwargs(cfg)
     probe = VectorEnv(cfg.env, 1, 0, seed=0, env_kwargs=env_kwargs)
     obs_space, act_space = probe.single_observation_space, probe.single_action_space
     probe.close()
-    encoder, learner, fixed, state, k_loop, policy_step, value_of, greedy_step = _build(
-        cfg, obs_space.shape, act_space
-    )
-    n_actor = nets.param_count(state.actor_params)
-    n_critic = nets.param_count(state.critic_params)
+    if cfg.method == "auto":
+        from vrbfn_jax import pretrain
+
+        # Before the run directory exists: a refused cache leaves nothing behind.
+        pretrain.ensure(cfg, log=log, progress=progress)
+    rundir.write_config(path, cfg)
+    if cfg.method == "random":
+        ev = None
+        if cfg.eval_episodes:
+            log(f"{cfg.env} / random: {cfg.eval_episodes} episodes of uniform random actions ...")
+            ev = _test_episodes(
+                dataclasses.replace(cfg, eval_policy="uniform"), random_policy(act_space, cfg.seed)
+            )
+            log(f"eval: {_format_eval(ev)}")
+        return _finish(path, ev, log)
+
+    agent = build_agent(cfg, obs_space.shape, act_space)
+    counts = trainable_params(agent.state)
+    trunk = f" + encoder {counts['trunk']:,}" if counts["trunk"] else ""
     log(
-        f"{cfg.env} / {cfg.method} / seed {cfg.seed}: {encoder.feature_dim(fixed)} features; "
-        f"trainable params: actor {n_actor:,} + critic {n_critic:,} = {n_actor + n_critic:,} "
-        "(paper, VRBFN: 257k)"
+        f"{cfg.env} / {cfg.method} / seed {cfg.seed}: heads' input {agent.inputs.shape} "
+        f"{agent.inputs.dtype}; trainable params: actor {counts['actor']:,} + critic "
+        f"{counts['critic']:,}{trunk} = {sum(counts.values()):,} "
+        f"(paper, {cfg.method}: {methods.PAPER_PARAMS[cfg.method]})"
     )
 
     ckpt = rundir.Checkpoints(path)
-    start, meta = 0, {"episodes": 0, "restarts": 0}
+    resume = Resume(0, agent.state, agent.fixed, agent.key, {"episodes": 0, "restarts": 0})
     latest = ckpt.latest()
     if latest is not None:
-        tree, meta = ckpt.restore(latest, {"state": state, "fixed": fixed, "key": k_loop})
-        state, fixed, k_loop = tree["state"], tree["fixed"], tree["key"]
-        start = int(meta["update"])
-        log(f"resuming from the checkpoint at update {start} ({int(state.env_steps):,} steps)")
+        tree, meta = ckpt.restore(
+            latest, {"state": agent.state, "fixed": agent.fixed, "key": agent.key}
+        )
+        resume = Resume(int(meta["update"]), tree["state"], tree["fixed"], tree["key"], meta)
+        log(
+            f"resuming from the checkpoint at update {resume.update} "
+            f"({int(resume.state.env_steps):,} steps)"
+        )
 
-    total = C.num_updates(cfg)
-    n, t_len = cfg.num_envs, cfg.rollout_steps
-    batch_steps = n * t_len
-    status = "finished"
-    if start < total:
-        ctx = {
-            "learner": learner,
-            "state": state,
-            "fixed": fixed,
-            "k_loop": k_loop,
-            "policy_step": policy_step,
-            "value_of": value_of,
-            "ckpt": ckpt,
-            "path": path,
-            "start": start,
-            "meta": meta,
-            "total": total,
-            "batch_steps": batch_steps,
-            "feature_dim": encoder.feature_dim(fixed),
-            "env_kwargs": env_kwargs,
-        }
-        status = _loop(cfg, ctx, log, progress)
-        state = ctx["state"]
+    status, state = "finished", resume.state
+    if resume.update < C.num_updates(cfg):
+        status, state = _loop(cfg, agent, resume, ckpt, path, log, progress)
     ckpt.close()
     if status != "finished":
         return Outcome(status, path, None)
 
-    _plot_curve(path, rundir.read_metrics(path), cfg.env)
+    _plot_curve(path, rundir.read_metrics(path), cfg)
     ev = None
     if cfg.eval_episodes:
         log(f"evaluating: {cfg.eval_episodes} episodes, {cfg.eval_policy} policy ...")
-        ev = run_eval(cfg, state, fixed, k_loop, greedy_step, policy_step)
+        ev = run_eval(cfg, agent, state, resume.fixed, resume.key)
         log(f"eval: {_format_eval(ev)}")
-    (path / "eval.json").write_text(json.dumps(ev or {"episodes": 0}, indent=2) + "\n")
-    log(f"done: {path}")
-    return Outcome("finished", path, ev)
+    return _finish(path, ev, log)
 
 
-def _loop(cfg, ctx: dict, log, progress) -> str:
-    """Updates from ``ctx['start']`` to ``ctx['total']``. Returns the run's status."""
-    learner, fixed, k_loop = ctx["learner"], ctx["fixed"], ctx["k_loop"]
-    policy_step, value_of, ckpt = ctx["policy_step"], ctx["value_of"], ctx["ckpt"]
-    state, start, total, meta = ctx["state"], ctx["start"], ctx["total"], ctx["meta"]
+class Resume(NamedTuple):
+    """Where the loop starts: the update count and what the checkpoint there holds."""
+
+    update: int
+    state: ppo.TrainState
+    fixed: dict
+    key: jax.Array
+    meta: dict
+
+
+def _loop(
+    cfg, agent: Agent, resume: Resume, ckpt: rundir.Checkpoints, path: Path, log, progress
+) -> tuple[str, ppo.TrainState]:
+    """Updates from ``resume.update`` to the last. Returns the run's status and final state."""
+    learner, fixed, k_loop = agent.learner, resume.fixed, resume.key
+    policy_step, value_of = agent.policy_step, agent.value_of
+    state, start, meta = resume.state, resume.update, resume.meta
+    total = C.num_updates(cfg)
+    batch_steps = cfg.num_envs * cfg.rollout_steps
     n, t_len = cfg.num_envs, cfg.rollout_steps
     k_act, k_upd = jax.random.fold_in(k_loop, 0), jax.random.fold_in(k_loop, 1)
-    buf = bridge.RolloutBuffer(t_len, n, ctx["feature_dim"])
+    buf = bridge.RolloutBuffer(t_len, n, agent.inputs.shape, agent.inputs.dtype)
     episodes_total = int(meta["episodes"])
     restarts_before = int(meta["restarts"])
-    metrics_log = rundir.MetricsLog(ctx["path"], start)
+    metrics_log = rundir.MetricsLog(path, start)
     use_bar = sys.stderr.isatty() if progress is None else progress
     bar = None
     if use_bar:
         from tqdm import tqdm
 
         bar = tqdm(
-            total=total * ctx["batch_steps"],
-            initial=start * ctx["batch_steps"],
+            total=total * batch_steps,
+            initial=start * batch_steps,
             unit="step",
             unit_scale=True,
             dynamic_ncols=True,
@@ -299,7 +371,7 @@ def _loop(cfg, ctx: dict, log, progress) -> str:
     log_every = max(1, total // 20)
 
     venv = VectorEnv(
-        cfg.env, n, C.num_workers(cfg), seed=_env_seed(cfg, start), env_kwargs=ctx["env_kwargs"]
+        cfg.env, n, C.num_workers(cfg), seed=_env_seed(cfg, start), env_kwargs=C.env_kwargs(cfg)
     )
     status = "finished"
 
@@ -353,8 +425,8 @@ def _loop(cfg, ctx: dict, log, progress) -> str:
                         f"error: non-finite loss at update {u + 1}; stopping. The last good "
                         f"checkpoint (update {ckpt.latest()}) is kept in {ckpt.dir}."
                     )
-                    return "nonfinite"
-                state = ctx["state"] = new_state
+                    return "nonfinite", state
+                state = new_state
                 episodes_total += len(rets)
                 done = u + 1
                 wall = time.perf_counter() - t_row
@@ -398,10 +470,10 @@ def _loop(cfg, ctx: dict, log, progress) -> str:
                         f"interrupted: checkpoint saved at update {done}. Run the same command "
                         "again to resume."
                     )
-                    return "interrupted"
+                    return "interrupted", state
     finally:
         if bar is not None:
             bar.close()
         metrics_log.close()
         venv.close()
-    return status
+    return status, state

@@ -1,0 +1,296 @@
+"""Auto's autoencoder (paper, section 5, method III): frames gathered with random actions, then
+pre-trained once per env and extractor seed and cached for every PPO seed that needs it.
+
+Place in the data flow: random-action envs -> **frames** -> autoencoder training -> the cached
+params that ``methods.auto`` loads as its frozen extractor.
+
+The cache, ``<runs>/<env>/auto/pretrained/seed<k>/``, holds ``config.json`` (what the cache was
+made with: a different config is refused, as a run directory's), ``frames.npy`` (the data set,
+kept so an interrupted pretraining resumes without gathering again), Orbax ``checkpoints/`` (one
+per epoch: pretraining resumes from the last), ``losses.json``, ``loss.png`` (train and held-out
+reconstruction MSE) and ``reconstructions.png`` (the paper's Figure 11).
+
+Randomness: frames from env seeds ``SeedSequence([k, 2])`` and actions and skips from
+``default_rng([k, 2, 1])`` (training uses branch 0, evaluation 1); the autoencoder's init and
+minibatch order from ``jax.random.key(k)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from vrbfn_jax import cnn, rundir
+from vrbfn_jax import config as C
+from vrbfn_jax.envs.vector import VectorEnv
+
+DATA_BRANCH = 2
+
+
+def cache_path(cfg: C.TrainConfig) -> Path:
+    return Path(cfg.runs).resolve() / cfg.env / "auto" / "pretrained" / f"seed{cfg.auto.seed}"
+
+
+def gather_kwargs(cfg: C.TrainConfig) -> dict:
+    """The env as the frames are gathered: ViZDoom at frame skip 1, so that the random skip
+    counts engine tics (paper: "random skip frames between 1 and 10")."""
+    kwargs = dict(C.env_kwargs(cfg))
+    if "frame_skip" in kwargs:
+        kwargs["frame_skip"] = 1
+    return kwargs
+
+
+def cache_config(cfg: C.TrainConfig) -> dict:
+    """What decides the autoencoder: the env's frames and the pretraining settings."""
+    return {"env": cfg.env, "env_kwargs": gather_kwargs(cfg), "auto": dataclasses.asdict(cfg.auto)}
+
+
+def _model(cfg: C.TrainConfig) -> cnn.AutoEncoder:
+    return cnn.AutoEncoder(cfg.auto.latent, cnn.latent_side(cfg.obs_size))
+
+
+def gather_frames(
+    env: str,
+    env_kwargs: dict,
+    n_frames: int,
+    max_skip: int,
+    seed: int,
+    num_envs: int = 8,
+    num_workers: int = 0,
+    progress: bool = False,
+) -> np.ndarray:
+    """``n_frames`` frames, uint8[n, H, W, C]: each env repeats a uniform random action for a
+    uniform 1..max_skip steps, then its frame is kept (the paper's random frame skip)."""
+    rng = np.random.default_rng([seed, DATA_BRANCH, 1])
+    out = None
+    kept = 0
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n_frames, desc="auto: gathering frames", unit="frame", unit_scale=True)
+    with VectorEnv(
+        env, num_envs, num_workers, seed=[seed, DATA_BRANCH], env_kwargs=env_kwargs
+    ) as v:
+        v.reset()
+        n_act = v.single_action_space.n
+        actions = rng.integers(0, n_act, num_envs)
+        left = rng.integers(1, max_skip + 1, num_envs)
+        while kept < n_frames:
+            obs, *_ = v.step(actions)
+            left -= 1
+            ready = np.flatnonzero(left == 0)[: n_frames - kept]
+            if out is None:
+                out = np.zeros((n_frames, *obs.shape[1:]), np.uint8)
+            out[kept : kept + len(ready)] = obs[ready]
+            kept += len(ready)
+            if bar is not None:
+                bar.update(len(ready))
+            done = left <= 0
+            actions[done] = rng.integers(0, n_act, int(done.sum()))
+            left[done] = rng.integers(1, max_skip + 1, int(done.sum()))
+    if bar is not None:
+        bar.close()
+    return out
+
+
+def _refuse_or_reset(path: Path, cfg: C.TrainConfig, log) -> None:
+    want = cache_config(cfg)
+    f = path / "config.json"
+    if not f.exists():
+        return
+    saved = json.loads(f.read_text())["config"]
+    diffs = C.differences(saved, want)
+    if not diffs:
+        return
+    if not cfg.overwrite:
+        raise C.ConfigError(
+            f"{path} holds an autoencoder pre-trained with a different config "
+            f"({'; '.join(diffs)}); pass --overwrite to replace it, or choose another "
+            "--auto.seed or --runs"
+        )
+    log(f"--overwrite: removing the pretraining cache {path}")
+    shutil.rmtree(path)
+
+
+def _split(frames: np.ndarray, heldout: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Indices of the training and held-out frames (a seeded shuffle)."""
+    idx = np.random.default_rng([seed, DATA_BRANCH, 2]).permutation(len(frames))
+    n_val = max(1, int(round(heldout * len(frames))))
+    return idx[n_val:], idx[:n_val]
+
+
+def ensure(cfg: C.TrainConfig, log=print, progress: bool | None = None) -> Path:
+    """Pre-trains ``cfg``'s autoencoder unless the cache holds it. Returns the cache path."""
+    path = cache_path(cfg)
+    _refuse_or_reset(path, cfg, log)
+    a = cfg.auto
+    if (path / "losses.json").exists():
+        return path
+    use_bar = sys.stderr.isatty() if progress is None else progress
+    path.mkdir(parents=True, exist_ok=True)
+    (path / "config.json").write_text(
+        json.dumps({"config": cache_config(cfg), "commit": rundir._git_commit()}, indent=2) + "\n"
+    )
+    t0 = time.perf_counter()
+    data = path / "frames.npy"
+    if data.exists():
+        frames = np.load(data)
+    else:
+        log(f"auto: gathering {a.frames:,} random-action frames (skip 1..{a.max_skip}) ...")
+        frames = gather_frames(
+            cfg.env,
+            gather_kwargs(cfg),
+            a.frames,
+            a.max_skip,
+            a.seed,
+            cfg.num_envs,
+            C.num_workers(cfg),
+            use_bar,
+        )
+        np.save(path / "frames.tmp.npy", frames)
+        (path / "frames.tmp.npy").rename(data)  # complete or absent
+    train_idx, val_idx = _split(frames, a.heldout, a.seed)
+
+    model = _model(cfg)
+    steps_per_epoch = max(1, len(train_idx) // a.batch_size)
+    tx = optax.adam(a.lr)
+    key = jax.random.key(a.seed)
+    params = model.init(jax.random.fold_in(key, 0), jnp.zeros((1, *frames.shape[1:]), jnp.uint8))
+    opt_state = tx.init(params)
+
+    def loss_fn(p, x):
+        return cnn.reconstruction_loss(model.apply(p, x), x)
+
+    @jax.jit
+    def step(p, o, x):
+        loss, g = jax.value_and_grad(loss_fn)(p, x)
+        upd, o = tx.update(g, o, p)
+        return optax.apply_updates(p, upd), o, loss
+
+    @jax.jit
+    def eval_loss(p, x):
+        return loss_fn(p, x)
+
+    def heldout_loss(p) -> float:
+        chunks = np.array_split(val_idx, max(1, len(val_idx) // 1024))
+        return float(
+            sum(float(eval_loss(p, jnp.asarray(frames[np.sort(c)]))) * len(c) for c in chunks)
+            / len(val_idx)
+        )
+
+    ckpt = rundir.Checkpoints(path)
+    history = {"epoch": [0], "train": [None], "heldout": [heldout_loss(params)]}
+    start = 0
+    if ckpt.latest() is not None:
+        tree, meta = ckpt.restore(ckpt.latest(), {"params": params, "opt": opt_state})
+        params, opt_state = tree["params"], tree["opt"]
+        start, history = int(meta["epoch"]), meta["history"]
+        log(f"auto: resuming pretraining after epoch {start}")
+    log(
+        f"auto: {a.epochs} epochs of {steps_per_epoch} steps (batch {a.batch_size}, lr {a.lr}); "
+        f"held-out MSE before: {history['heldout'][0]:.5f}"
+    )
+    bar = None
+    if use_bar:
+        from tqdm import tqdm
+
+        bar = tqdm(
+            total=a.epochs * steps_per_epoch,
+            initial=start * steps_per_epoch,
+            desc="auto: pretraining",
+            unit="step",
+        )
+    try:
+        for epoch in range(start, a.epochs):
+            order = np.asarray(
+                jax.random.permutation(jax.random.fold_in(key, 1 + epoch), len(train_idx))
+            )
+            losses = []
+            for s in range(steps_per_epoch):
+                batch = np.sort(train_idx[order[s * a.batch_size : (s + 1) * a.batch_size]])
+                params, opt_state, loss = step(params, opt_state, jnp.asarray(frames[batch]))
+                losses.append(loss)
+                if bar is not None:
+                    bar.update(1)
+            history["epoch"].append(epoch + 1)
+            history["train"].append(float(np.mean(jax.device_get(losses))))
+            history["heldout"].append(heldout_loss(params))
+            log(
+                f"auto: epoch {epoch + 1}/{a.epochs}  train MSE {history['train'][-1]:.5f}  "
+                f"held-out MSE {history['heldout'][-1]:.5f}"
+            )
+            ckpt.save(
+                epoch + 1,
+                {"params": params, "opt": opt_state},
+                {"epoch": epoch + 1, "history": history},
+            )
+    finally:
+        if bar is not None:
+            bar.close()
+        ckpt.close()
+    _plot(path, history, frames[val_idx[:8]], model, params, cfg.env)
+    record = {
+        **history,
+        "wall_s": round(time.perf_counter() - t0, 1),
+        "steps": a.epochs * steps_per_epoch,
+    }
+    (path / "losses.json").write_text(json.dumps(record, indent=2) + "\n")
+    log(f"auto: pre-trained ({record['wall_s']:.0f} s): {path}")
+    return path
+
+
+def load(cfg: C.TrainConfig) -> dict:
+    """The pre-trained autoencoder's params (:func:`ensure` must have run)."""
+    path = cache_path(cfg)
+    if not (path / "losses.json").exists():
+        raise C.ConfigError(f"no pre-trained autoencoder in {path}; run the auto method first")
+    model = _model(cfg)
+    like = model.init(jax.random.key(0), jnp.zeros((1, cfg.obs_size, cfg.obs_size, 3), jnp.uint8))
+    ckpt = rundir.Checkpoints(path)
+    tx = optax.adam(cfg.auto.lr)
+    tree, _ = ckpt.restore(ckpt.latest(), {"params": like, "opt": tx.init(like)})
+    ckpt.close()
+    return tree["params"]
+
+
+def _plot(path: Path, history: dict, frames: np.ndarray, model, params, env: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.4))
+    ax.plot(history["epoch"][1:], history["train"][1:], "o-", label="train (epoch mean)")
+    ax.plot(history["epoch"], history["heldout"], "s-", label="held-out")
+    ax.set_yscale("log")
+    ax.set_xlabel("epoch (one pass over the frames)")
+    ax.set_ylabel("reconstruction MSE")
+    ax.set_title(f"{env}: auto's autoencoder")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path / "loss.png", dpi=110)
+    plt.close(fig)
+
+    recon = np.clip(np.asarray(model.apply(params, jnp.asarray(frames))), 0.0, 1.0)
+    n = len(frames)
+    fig, axes = plt.subplots(2, n, figsize=(1.5 * n, 3.3))
+    for i in range(n):
+        for row, img in ((0, frames[i] / 255.0), (1, recon[i])):
+            axes[row, i].imshow(img)
+            axes[row, i].axis("off")
+    axes[0, 0].set_title("held-out frames", loc="left", fontsize=9)
+    axes[1, 0].set_title("reconstructions", loc="left", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path / "reconstructions.png", dpi=110)
+    plt.close(fig)
