@@ -52,7 +52,8 @@ lock:
 	rm -rf /tmp/vrbfn_lock && $(PYTHON) -m venv /tmp/vrbfn_lock
 	/tmp/vrbfn_lock/bin/pip install -q --upgrade pip
 	/tmp/vrbfn_lock/bin/pip install -q -e ".[dev]"
-	/tmp/vrbfn_lock/bin/pip freeze --exclude-editable | grep -v '^-e' > constraints.txt
+	/tmp/vrbfn_lock/bin/pip freeze --exclude-editable | grep -v '^-e' \
+	    | sed -E 's|^torch @ .*/torch-([^-]+)-.*|torch==\1|; s|%2B|+|' > constraints.txt
 	rm -rf /tmp/vrbfn_lock
 
 clean:

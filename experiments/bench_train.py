@@ -25,7 +25,7 @@ from experiments import bench_envs
 from experiments._bench import time_call, write_result
 from vrbfn_jax import config as C
 from vrbfn_jax import rundir
-from vrbfn_jax.methods import make_encoder
+from vrbfn_jax.methods import make_method
 from vrbfn_jax.train import train
 
 # The bare-engine baseline: a DoomGame loop in one process per core.
@@ -62,10 +62,18 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=51_200, help="steps per run")
     ap.add_argument("--env", default="hgs")
+    ap.add_argument(
+        "--method",
+        default="vrbfn",
+        choices=("vrbfn", "cnn", "cnn_auto", "cnn_rdm"),
+        help="the method trained (auto and resnet need a cache or weights: not benched here)",
+    )
     ap.add_argument("--rounds", type=int, default=2, help="alternations of the two modes")
     args = ap.parse_args(argv)
     t_start = time.perf_counter()
-    cfg = dataclasses.replace(C.TrainConfig(), env=args.env, steps=args.steps, eval_episodes=0)
+    cfg = dataclasses.replace(
+        C.defaults(args.method), env=args.env, steps=args.steps, eval_episodes=0
+    )
     # The trainer's default (ViZDoom: envs stepped from threads in this process) against worker
     # processes, alternated in the same run: this machine's speed drifts by +-20% over minutes.
     modes = {"default": cfg, "workers": dataclasses.replace(cfg, num_workers=BARE_PROCESSES)}
@@ -79,7 +87,7 @@ def main(argv=None):
     t_sim, t_act, t_learn = res["default"]["sim"], res["default"]["act"], res["default"]["learn"]
 
     # Extraction alone, on the batch the loop extracts at every step.
-    enc = make_encoder(cfg.method, cfg.vrbfn)
+    enc = make_method(cfg)
     fixed = enc.init(jax.random.key(0), (cfg.obs_size, cfg.obs_size, 3))
     frames = jnp.asarray(
         np.random.default_rng(0).integers(
@@ -96,6 +104,7 @@ def main(argv=None):
     figures = {
         "settings": {
             "env": cfg.env,
+            "method": cfg.method,
             "steps": args.steps,
             "num_envs": cfg.num_envs,
             "num_workers": C.num_workers(cfg),
@@ -129,9 +138,10 @@ def main(argv=None):
     for k, v in figures["time_share"].items():
         print(f"  {k:<17} {100 * v:7.1f} %")
     path = write_result(
-        "bench_train",
+        "bench_train" if cfg.method == "vrbfn" else f"bench_train_{cfg.method}",
         figures,
-        f"python -m experiments.bench_train --steps {args.steps} --rounds {args.rounds}",
+        f"python -m experiments.bench_train --method {cfg.method} --steps {args.steps} "
+        f"--rounds {args.rounds}",
         time.perf_counter() - t_start,
     )
     print(f"  wrote {path}")

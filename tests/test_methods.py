@@ -1,0 +1,362 @@
+"""The paper's baselines: layers against their formulas, ResNet18 against torchvision, parameter
+counts, what trains and what stays frozen, auto's pretraining cache, and each method through
+the real pipeline at a tiny budget."""
+
+import dataclasses
+import json
+from pathlib import Path
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from experiments import train as cli
+from tests.test_train import SMALL, _final_params, _numbers, _quiet, _run_cli
+from vrbfn_jax import cnn, methods, ppo, pretrain, resnet, rundir
+from vrbfn_jax import config as C
+from vrbfn_jax import train as T
+from vrbfn_jax.networks import ActionSpec, param_count
+
+HGS = ActionSpec("discrete", 4)
+# A tiny pretraining: 96 frames, 2 epochs of 5 steps.
+TINY_AUTO = ["--auto.frames", "96", "--auto.epochs", "2", "--auto.batch-size", "16"]
+
+
+def _frames(n, seed=0, size=64):
+    return jnp.asarray(np.random.default_rng(seed).integers(0, 256, (n, size, size, 3), np.uint8))
+
+
+# -- layers against lax's formulas -----------------------------------------------------------
+
+
+@pytest.mark.parametrize("k, s, c_in, size", [(8, 4, 3, 64), (3, 2, 32, 15), (3, 2, 64, 7)])
+def test_im2col_conv_matches_lax(k, s, c_in, size):
+    x = jax.random.normal(jax.random.key(0), (2, size, size, c_in))
+    layer = cnn.Conv(16, k, s)
+    p = layer.init(jax.random.key(1), x)
+    p = {"params": {**p["params"], "bias": jax.random.normal(jax.random.key(2), (16,))}}
+    want = cnn.conv_reference(x, p["params"]["kernel"], p["params"]["bias"], s)
+    np.testing.assert_allclose(layer.apply(p, x), want, atol=1e-5)
+
+
+@pytest.mark.parametrize("k, s, size", [(8, 4, 15), (3, 2, 3), (3, 2, 7)])
+def test_col2im_conv_transpose_matches_lax(k, s, size):
+    y = jax.random.normal(jax.random.key(0), (2, size, size, 8))
+    layer = cnn.ConvTranspose(5, k, s)
+    p = layer.init(jax.random.key(1), y)
+    want = cnn.conv_transpose_reference(y, p["params"]["kernel"], p["params"]["bias"], s)
+    got = layer.apply(p, y)
+    assert got.shape == (2, (size - 1) * s + k, (size - 1) * s + k, 5)
+    np.testing.assert_allclose(got, want, atol=1e-5)
+
+
+def test_encoder_decoder_shapes():
+    frames = _frames(2)
+    enc = cnn.Encoder()
+    latent = enc.apply(enc.init(jax.random.key(0), frames), frames)
+    assert latent.shape == (2, 576) and cnn.latent_side(64) == 3
+    ae = cnn.AutoEncoder()
+    p = ae.init(jax.random.key(0), frames)
+    assert ae.apply(p, frames).shape == (2, 64, 64, 3)
+    assert ae.apply(p, frames, method=cnn.AutoEncoder.encode).shape == (2, 512)
+
+
+# -- ResNet18 against torchvision ------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def resnet_weights(tmp_path_factory):
+    """A randomly initialised torchvision resnet18 (batch-norm statistics made non-trivial),
+    saved as a .pth and converted by the project's converter."""
+    import torch
+
+    from experiments import convert_resnet
+    from tests.torch_cpu import import_torchvision
+
+    tv = import_torchvision()
+    torch.manual_seed(0)
+    net = tv.models.resnet18()
+    with torch.no_grad():
+        for m in net.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.uniform_(-0.2, 0.2)
+                m.running_var.uniform_(0.5, 1.5)
+                m.weight.uniform_(0.5, 1.5)
+                m.bias.uniform_(-0.2, 0.2)
+    d = tmp_path_factory.mktemp("resnet")
+    torch.save(net.state_dict(), d / "resnet18.pth")
+    assert convert_resnet.main([str(d / "resnet18.pth"), str(d / "resnet18.safetensors")]) == 0
+    return net.eval(), d / "resnet18.safetensors"
+
+
+def test_resnet_matches_torchvision(resnet_weights):
+    import torch
+
+    net, path = resnet_weights
+    net.fc = torch.nn.Identity()
+    frames = np.asarray(_frames(4, seed=3))
+    x = torch.from_numpy(frames.copy()).permute(0, 3, 1, 2).float() / 255.0
+    mean = torch.tensor(resnet.IMAGENET_MEAN).view(1, 3, 1, 1)
+    std = torch.tensor(resnet.IMAGENET_STD).view(1, 3, 1, 1)
+    with torch.no_grad():
+        want = net((x - mean) / std).numpy()
+    params = resnet.load(path)
+    got = np.asarray(resnet.features(params, frames))
+    assert got.shape == (4, 512) and got.dtype == np.float32
+    np.testing.assert_allclose(got, want, atol=1e-4, rtol=1e-4)
+    # uint8 and [0, 1] float frames give the same features.
+    np.testing.assert_allclose(resnet.features(params, frames / 255.0), got, atol=1e-5)
+
+
+def test_resnet_load_refuses_a_missing_or_foreign_file(tmp_path):
+    from safetensors.numpy import save_file
+
+    with pytest.raises(FileNotFoundError, match="convert_resnet"):
+        resnet.load(tmp_path / "nope.safetensors")
+    save_file({"w": np.zeros(3, np.float32)}, str(tmp_path / "other.safetensors"))
+    with pytest.raises(ValueError, match="not a torchvision resnet18"):
+        resnet.load(tmp_path / "other.safetensors")
+
+
+def test_resnet_without_weights_exits_2_with_how_to(capsys, monkeypatch):
+    monkeypatch.delenv(C.RESNET_ENV_VAR, raising=False)
+    assert cli.main(["--method", "resnet"]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert "experiments.convert_resnet" in err and C.RESNET_ENV_VAR in err
+
+
+# -- parameter counts, against the paper's (section 5) ---------------------------------------
+
+
+def _heads_and_trunk(method: methods.Method, fixed, obs_shape=(64, 64, 3)) -> int:
+    learner = ppo.make_learner(ppo.PPOConfig(), HGS, 10, trunk=method.trunk)
+    spec = methods.input_spec(method, fixed, obs_shape)
+    state = learner.init(jax.random.key(0), spec.shape, spec.dtype)
+    return sum(T.trainable_params(state).values())
+
+
+def test_trainable_parameter_counts():
+    ae = cnn.AutoEncoder()
+    ae_params = ae.init(jax.random.key(0), _frames(1))
+    cases = {
+        "vrbfn": (methods.vrbfn(C.VRBFNConfig()), 257_413),
+        "cnn": (methods.cnn_trainable("cnn", 1.0, 64), 209_957),
+        "cnn_auto": (methods.cnn_trainable("cnn_auto", 1.0, 64), 271_496),
+        "cnn_rdm": (methods.cnn_rdm(0.1), 148_357),
+        "auto": (methods.auto(lambda: ae_params, 512, 64), 131_973),
+    }
+    for name, (method, want) in cases.items():
+        fixed = method.init(jax.random.key(0), (64, 64, 3))
+        assert _heads_and_trunk(method, fixed) == want, name
+    # resnet: two 512 -> 128 heads, like auto.
+    fake = jax.ShapeDtypeStruct((512,), jnp.float32)
+    learner = ppo.make_learner(ppo.PPOConfig(), HGS, 10)
+    st = learner.init(jax.random.key(0), fake.shape)
+    assert param_count(st.actor_params) + param_count(st.critic_params) == 131_973
+
+
+def test_cnn_rdm_weights_are_normal_with_the_paper_std():
+    fixed = methods.cnn_rdm(0.1).init(jax.random.key(0), (64, 64, 3))
+    w = np.concatenate([np.ravel(x) for x in jax.tree.leaves(fixed) if np.ndim(x) == 4])
+    assert abs(w.std() - 0.1) < 0.005 and abs(w.mean()) < 0.005
+
+
+# -- what trains and what stays frozen -------------------------------------------------------
+
+
+def _batch(obs, t=4, b=16, seed=0):
+    rng = np.random.default_rng(seed)
+    z = lambda: jnp.asarray(rng.normal(size=(t, b)).astype(np.float32))
+    return ppo.Batch(
+        obs=obs.reshape(t, b, *obs.shape[1:]),
+        actions=jnp.asarray(rng.integers(0, 4, (t, b)), jnp.int32),
+        log_probs=jnp.full((t, b), -np.log(4.0), jnp.float32),
+        values=z(),
+        rewards=z(),
+        next_values=z(),
+        terminated=jnp.zeros((t, b), bool),
+        truncated=jnp.zeros((t, b), bool),
+    )
+
+
+def test_trainable_encoder_changes_and_decoder_gets_gradient():
+    frames = _frames(64)
+    for name in ("cnn", "cnn_auto"):
+        m = methods.cnn_trainable(name, 1.0, 64)
+        learner = ppo.make_learner(ppo.PPOConfig(), HGS, 10, trunk=m.trunk, aux_coef=1.0)
+        state = learner.init(jax.random.key(0), (64, 64, 3), jnp.uint8)
+        new, metrics = learner.update(state, _batch(frames), jax.random.key(1))
+        before, after = jax.tree.leaves(state.trunk_params), jax.tree.leaves(new.trunk_params)
+        assert all(not np.array_equal(a, b) for a, b in zip(before, after, strict=True)), name
+        assert np.isfinite(metrics["recon_loss"]) == (name == "cnn_auto")
+    # cnn_auto: the decoder's params move, so the reconstruction loss reaches them.
+    dec = lambda s: s.trunk_params["params"]["decoder"]
+    assert not any(
+        np.array_equal(a, b)
+        for a, b in zip(jax.tree.leaves(dec(state)), jax.tree.leaves(dec(new)), strict=True)
+    )
+
+
+def test_cnn_auto_loss_includes_the_weighted_reconstruction_term():
+    frames = _frames(64)
+    trunk = cnn.ConvAuto()
+    losses = {}
+    # One minibatch step: the metrics are the loss at the initial params, before any change.
+    one_step = ppo.PPOConfig(epochs=1, num_minibatches=1)
+    for coef in (0.0, 2.0):
+        learner = ppo.make_learner(one_step, HGS, 10, trunk=trunk, aux_coef=coef)
+        state = learner.init(jax.random.key(0), (64, 64, 3), jnp.uint8)
+        _, metrics = learner.update(state, _batch(frames), jax.random.key(1))
+        losses[coef] = metrics
+    recon = float(losses[0.0]["recon_loss"])
+    assert recon > 0 and float(losses[2.0]["recon_loss"]) == recon
+    gap = float(losses[2.0]["loss"] - losses[0.0]["loss"])
+    np.testing.assert_allclose(gap, 2.0 * recon, rtol=1e-5)
+
+
+# -- the pipeline, every method --------------------------------------------------------------
+
+
+def _cfg(tmp_path, method, *extra):
+    return cli.parse([*SMALL, "--runs", str(tmp_path / "runs"), "--method", method, *extra])
+
+
+@pytest.mark.parametrize("method", ["cnn", "cnn_auto", "cnn_rdm", "auto"])
+def test_each_method_trains_and_evaluates(tmp_path, method):
+    extra = TINY_AUTO if method == "auto" else []
+    out = T.train(_cfg(tmp_path, method, *extra), log=_quiet, progress=False)
+    assert out.status == "finished"
+    p = out.path
+    assert p == (tmp_path / "runs" / "hgs" / method / "seed0").resolve()
+    rows = rundir.read_metrics(p)
+    assert len(rows) == 6 and np.isfinite(float(rows[-1]["loss"]))
+    assert np.isfinite(float(rows[-1]["recon_loss"])) == (method == "cnn_auto")
+    ev = json.loads((p / "eval.json").read_text())
+    assert ev["episodes"] == 3 and ev["policy"] == "greedy"
+    assert (p / "curve.png").exists()
+    saved = rundir.read_config(p)
+    assert saved["method"] == method
+    # End-to-end methods take the Atari update size; frozen ones the pipeline's.
+    assert saved["ppo"]["epochs"] == (4 if method in C.TRAINABLE else 10)
+
+
+def test_frozen_extractor_is_bit_identical_after_training(tmp_path):
+    cfg = _cfg(tmp_path, "cnn_rdm")
+    T.train(dataclasses.replace(cfg, eval_episodes=0), log=_quiet, progress=False)
+    path = rundir.run_path(cfg)
+    probe = T.VectorEnv("hgs", 1, 0, env_kwargs=C.env_kwargs(cfg))
+    agent = T.build_agent(cfg, probe.single_observation_space.shape, probe.single_action_space)
+    probe.close()
+    ck = rundir.Checkpoints(path)
+    tree, _ = ck.restore(
+        ck.latest(), {"state": agent.state, "fixed": agent.fixed, "key": agent.key}
+    )
+    ck.close()
+    chex.assert_trees_all_equal(tree["fixed"], agent.fixed)
+    assert not np.array_equal(
+        tree["state"].actor_params["params"]["Dense_0"]["kernel"],
+        agent.state.actor_params["params"]["Dense_0"]["kernel"],
+    )
+
+
+def test_resnet_method_runs_with_weights(tmp_path, resnet_weights):
+    _, weights = resnet_weights
+    cfg = _cfg(tmp_path, "resnet", "--resnet.weights", str(weights), "--eval-episodes", "2")
+    out = T.train(cfg, log=_quiet, progress=False)
+    assert out.status == "finished" and out.eval["episodes"] == 2
+    assert rundir.read_config(out.path)["resnet"]["weights"] == str(weights.resolve())
+
+
+def test_random_method_writes_config_and_eval_only(tmp_path):
+    out = T.train(_cfg(tmp_path, "random", "--eval-episodes", "4"), log=_quiet, progress=False)
+    p = out.path
+    assert sorted(x.name for x in p.iterdir()) == ["config.json", "eval.json"]
+    ev = json.loads((p / "eval.json").read_text())
+    assert ev["episodes"] == 4 and ev["policy"] == "uniform"
+    again = T.train(_cfg(tmp_path, "random", "--eval-episodes", "4"), log=_quiet, progress=False)
+    assert again.status == "already_done"
+
+
+@pytest.mark.parametrize("method", ["cnn", "cnn_rdm"])
+def test_sigkill_then_resume_is_bit_identical_per_method(tmp_path, method):
+    args = [*SMALL, "--eval-episodes", "0", "--num-workers", "1", "--method", method]
+    runs_a, runs_b = str(tmp_path / "a"), str(tmp_path / "b")
+    assert _run_cli([*args, "--runs", runs_a], tmp_path).returncode == 0
+    killed = _run_cli([*args, "--runs", runs_b], tmp_path, {"VRBFN_FAULT": "kill@3"})
+    assert killed.returncode == -9
+    resumed = _run_cli([*args, "--runs", runs_b], tmp_path)
+    assert resumed.returncode == 0, resumed.stderr
+    assert "resuming from the checkpoint at update 2" in resumed.stdout
+    cfg = cli.parse([*args, "--runs", runs_a])
+    path = lambda r: Path(r).resolve() / "hgs" / method / "seed0"
+    (state_a, meta_a), (state_b, meta_b) = (_final_params(path(r), cfg) for r in (runs_a, runs_b))
+    chex.assert_trees_all_equal(state_a, state_b)
+    assert meta_a == meta_b
+    assert _numbers(rundir.read_metrics(path(runs_a))) == _numbers(
+        rundir.read_metrics(path(runs_b))
+    )
+
+
+# -- auto's pretraining ----------------------------------------------------------------------
+
+
+def test_pretraining_lowers_heldout_loss_and_is_cached(tmp_path):
+    cfg = _cfg(tmp_path, "auto", *TINY_AUTO)
+    logs = []
+    path = pretrain.ensure(cfg, log=logs.append, progress=False)
+    losses = json.loads((path / "losses.json").read_text())
+    assert losses["heldout"][-1] < losses["heldout"][0]
+    for f in ("frames.npy", "loss.png", "reconstructions.png", "config.json"):
+        assert (path / f).exists(), f
+    assert np.load(path / "frames.npy").shape == (96, 64, 64, 3)
+    # Reused: nothing is gathered or trained again, for any PPO seed.
+    again = []
+    pretrain.ensure(dataclasses.replace(cfg, seed=3), log=again.append, progress=False)
+    assert again == []
+    # The frozen features come from the cached params.
+    params = pretrain.load(cfg)
+    feats = methods.auto(lambda: params, 512, 64).features(params, _frames(2))
+    assert feats.shape == (2, 512)
+
+
+def test_pretraining_cache_with_another_config_is_refused(tmp_path):
+    cfg = _cfg(tmp_path, "auto", *TINY_AUTO)
+    pretrain.ensure(cfg, log=_quiet, progress=False)
+    other = dataclasses.replace(cfg, auto=dataclasses.replace(cfg.auto, lr=1e-3))
+    with pytest.raises(C.ConfigError, match=r"different config.*auto\.lr.*--overwrite"):
+        T.train(other, log=_quiet, progress=False)
+    assert not rundir.run_path(other).exists()  # nothing was started
+    assert (pretrain.cache_path(cfg) / "losses.json").exists()  # nothing was lost
+
+
+def test_pretraining_resumes_after_an_interrupted_epoch(tmp_path, monkeypatch):
+    cfg = _cfg(tmp_path, "auto", *TINY_AUTO)
+    real_save = rundir.Checkpoints.save
+
+    def save_then_die(self, step, tree, meta):
+        real_save(self, step, tree, meta)
+        if step == 1:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(rundir.Checkpoints, "save", save_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        pretrain.ensure(cfg, log=_quiet, progress=False)
+    monkeypatch.setattr(rundir.Checkpoints, "save", real_save)
+    logs = []
+    pretrain.ensure(cfg, log=logs.append, progress=False)
+    assert any("resuming pretraining after epoch 1" in m for m in logs)
+    assert not any("gathering" in m for m in logs)  # the frames were kept
+
+    fresh = _cfg(tmp_path / "fresh", "auto", *TINY_AUTO)
+    pretrain.ensure(fresh, log=_quiet, progress=False)
+    chex.assert_trees_all_equal(pretrain.load(cfg), pretrain.load(fresh))
+
+
+def test_help_lists_the_methods(tmp_path):
+    out = _run_cli(["--help"], tmp_path)
+    for m in C.METHODS:
+        assert m in out.stdout
+    assert "--auto.epochs" in out.stdout and "--resnet.weights" in out.stdout
