@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from experiments import train as cli
-from tests.test_train import SMALL, _final_params, _numbers, _quiet, _run_cli
+from tests.test_train import SMALL, _final_params, _numbers, _quiet, _restore_last, _run_cli
 from vrbfn_jax import cnn, methods, ppo, pretrain, resnet, rundir
 from vrbfn_jax import config as C
 from vrbfn_jax import train as T
@@ -246,15 +246,7 @@ def test_each_method_trains_and_evaluates(tmp_path, method):
 def test_frozen_extractor_is_bit_identical_after_training(tmp_path):
     cfg = _cfg(tmp_path, "cnn_rdm")
     T.train(dataclasses.replace(cfg, eval_episodes=0), log=_quiet, progress=False)
-    path = rundir.run_path(cfg)
-    probe = T.VectorEnv("hgs", 1, 0, env_kwargs=C.env_kwargs(cfg))
-    agent = T.build_agent(cfg, probe.single_observation_space.shape, probe.single_action_space)
-    probe.close()
-    ck = rundir.Checkpoints(path)
-    tree, _ = ck.restore(
-        ck.latest(), {"state": agent.state, "fixed": agent.fixed, "key": agent.key}
-    )
-    ck.close()
+    agent, tree, _ = _restore_last(rundir.run_path(cfg), cfg)
     chex.assert_trees_all_equal(tree["fixed"], agent.fixed)
     assert not np.array_equal(
         tree["state"].actor_params["params"]["Dense_0"]["kernel"],

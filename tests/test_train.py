@@ -67,8 +67,8 @@ def _run_cli(args, tmp, env_extra=None, new_session=False):
         return subprocess.CompletedProcess(proc.args, proc.returncode, out.read(), err.read())
 
 
-def _final_params(path: Path, cfg: C.TrainConfig):
-    """The actor and critic params of a run's last checkpoint."""
+def _restore_last(path: Path, cfg: C.TrainConfig):
+    """A freshly built agent, and the tree and counters of the run's last checkpoint."""
     probe = T.VectorEnv(cfg.env, 1, 0, env_kwargs=C.env_kwargs(cfg))
     agent = T.build_agent(cfg, probe.single_observation_space.shape, probe.single_action_space)
     probe.close()
@@ -77,6 +77,12 @@ def _final_params(path: Path, cfg: C.TrainConfig):
         ck.latest(), {"state": agent.state, "fixed": agent.fixed, "key": agent.key}
     )
     ck.close()
+    return agent, tree, meta
+
+
+def _final_params(path: Path, cfg: C.TrainConfig):
+    """The train state and counters of a run's last checkpoint."""
+    _, tree, meta = _restore_last(path, cfg)
     return tree["state"], meta
 
 

@@ -52,10 +52,6 @@ class Method(NamedTuple):
     trunk: nn.Module | None = None
     aux_coef: float = 0.0
 
-    @property
-    def trainable(self) -> bool:
-        return self.trunk is not None
-
 
 def input_spec(method: Method, fixed, obs_shape) -> jax.ShapeDtypeStruct:
     """What the buffer holds per env step: ``features`` of one frame, by shape inference."""

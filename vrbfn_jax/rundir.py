@@ -57,6 +57,17 @@ def _git_commit() -> str:
         return "unknown"
 
 
+def _cpu_model() -> str:
+    """The CPU's model name (machines of this project differ: Intel or AMD)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
 def write_config(path: Path, cfg: C.TrainConfig) -> None:
     record = {
         "config": C.to_dict(cfg),
@@ -64,6 +75,7 @@ def write_config(path: Path, cfg: C.TrainConfig) -> None:
         "commit": _git_commit(),
         "machine": {
             "platform": platform.platform(),
+            "cpu": _cpu_model(),
             "cpu_count": os.cpu_count(),
             "jax_backend": jax.default_backend(),
             "jax_version": jax.__version__,
