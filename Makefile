@@ -34,6 +34,7 @@ bench: $(STAMP)
 	$(PY) -m experiments.bench_ppo
 	$(PY) -m experiments.bench_envs
 	$(PY) -m experiments.bench_train
+	$(PY) -m experiments.bench_methods
 
 lint: $(STAMP)
 	$(PY) -m ruff format --check .

@@ -110,6 +110,20 @@ def test_resnet_matches_torchvision(resnet_weights):
     np.testing.assert_allclose(resnet.features(params, frames / 255.0), got, atol=1e-5)
 
 
+def test_benchmark_resnet_weights_have_torchvision_names_and_shapes(tmp_path, resnet_weights):
+    """bench_methods times resnet on random weights: they must be a real resnet18's layout."""
+    from safetensors.numpy import load_file
+
+    from experiments.bench_methods import random_resnet_weights
+
+    ours = load_file(str(random_resnet_weights(tmp_path / "random.safetensors")))
+    theirs = load_file(str(resnet_weights[1]))
+    theirs = {k: v for k, v in theirs.items() if not k.startswith("fc.")}
+    assert {k: v.shape for k, v in ours.items()} == {
+        k: v.shape for k, v in theirs.items() if not k.endswith("num_batches_tracked")
+    }
+
+
 def test_resnet_load_refuses_a_missing_or_foreign_file(tmp_path):
     from safetensors.numpy import save_file
 

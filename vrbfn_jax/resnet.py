@@ -21,6 +21,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from vrbfn_jax import cnn
+
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 BN_EPS = 1e-5  # torch.nn.BatchNorm2d's default
@@ -64,13 +66,11 @@ def load(path) -> dict:
 
 
 def _conv(x, w, stride: int, pad: int):
-    return jax.lax.conv_general_dilated(
-        x,
-        w,
-        (stride, stride),
-        ((pad, pad), (pad, pad)),
-        dimension_numbers=("NHWC", "HWIO", "NHWC"),
-    )
+    """A zero-padded strided convolution, ``w`` HWIO, as im2col + one matmul: XLA's CPU
+    convolution takes about 0.4 s for layer4's 3x3 on a 2 x 2 x 512 map of 8 frames, the
+    matmul 0.01 s."""
+    x = jnp.pad(x, ((0, 0), (pad, pad), (pad, pad), (0, 0)))
+    return cnn.patches(x, w.shape[0], stride) @ w.reshape(-1, w.shape[-1])
 
 
 def _bn(x, p):
