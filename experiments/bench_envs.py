@@ -5,7 +5,9 @@ in the same number of processes, no resize) is the physical limit of this machin
 in the same run.
 ViZDoom envs are also timed in-process (``num_workers=0``, stepped from threads), as the trainer
 runs them.
-Also times the PyBullet rendering with our renderer flags against the TinyRenderer defaults.
+The PyBullet envs are timed with the layered renderer (``fast_render``, the default) and with
+the physics client drawn directly, alternated in the same run, and one env's step is split into
+rendering and the rest.
 Writes ``results/bench_envs.json``.
 
     python -m experiments.bench_envs [--steps 4000] [--envs 8] [--workers 2]
@@ -94,35 +96,55 @@ def _bare(scenario, steps, n, workers):
     return sum(s / dt for s, dt in res)
 
 
-def _render_speedup(frames=200):
-    """Frames/s of the reaching scene with our render flags vs the TinyRenderer defaults."""
-    import pybullet as pb
-
-    from vrbfn_jax.envs import bullet
-
-    env = envs.make("reach").unwrapped
+def _bullet_split(name, steps, fast_render):
+    """ms per step of one PyBullet env, split into rendering and the rest (physics, reward)."""
+    env = envs.make(name, fast_render=fast_render)
+    u = env.unwrapped
     env.reset(seed=0)
-    eye = env._cube_pos + np.array(bullet.SCENE["reach_eye_offset"])
-    view = pb.computeViewMatrix(eye, env._cube_pos, [0, 0, 1])
-    out = {}
-    for label, kw in {
-        "default": {},
-        "ours": {"shadow": 0, "flags": pb.ER_NO_SEGMENTATION_MASK},
-    }.items():
+    spent = [0.0]
+    draw = u._render
+
+    def timed_render(*a):
         t0 = time.perf_counter()
-        for _ in range(frames):
-            pb.getCameraImage(
-                64,
-                64,
-                view,
-                env._proj,
-                renderer=pb.ER_TINY_RENDERER,
-                physicsClientId=env._client,
-                **kw,
-            )
-        out[label] = frames / (time.perf_counter() - t0)
+        out = draw(*a)
+        spent[0] += time.perf_counter() - t0
+        return out
+
+    u._render = timed_render
+    rng = np.random.default_rng(0)
+    spent[0] = 0.0
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        _, _, te, tr, _ = env.step(int(rng.integers(env.action_space.n)))
+        if te or tr:
+            env.reset()
+    total = time.perf_counter() - t0
     env.close()
-    return out
+    return {"render_ms": 1e3 * spent[0] / steps, "other_ms": 1e3 * (total - spent[0]) / steps}
+
+
+def _bullet_render(name, steps, n, workers):
+    """The layered renderer (the default) against drawing the physics client, alternated."""
+    out = {}
+    for label, fast in (("full", False), ("fast", True), ("full_2", False), ("fast_2", True)):
+        with VectorEnv(
+            name, n, num_workers=workers, seed=0, env_kwargs={"fast_render": fast}
+        ) as venv:
+            venv.reset()
+            rng = np.random.default_rng(0)
+            t0 = time.perf_counter()
+            for _ in range(steps // n):
+                venv.step(rng.integers(0, venv.single_action_space.n, n))
+            out[label] = (steps // n) * n / (time.perf_counter() - t0)
+    row = {
+        "vector_full_render": (out["full"] + out["full_2"]) / 2,
+        "vector_fast_render": (out["fast"] + out["fast_2"]) / 2,
+    }
+    row["fast_to_full"] = row["vector_fast_render"] / row["vector_full_render"]
+    for label, fast in (("full", False), ("fast", True)):
+        for k, v in _bullet_split(name, steps // 2, fast).items():
+            row[f"{label}_{k}"] = v
+    return row
 
 
 def main(argv=None):
@@ -147,10 +169,12 @@ def main(argv=None):
             row["bare"] = _bare(name, steps, args.envs, args.workers)
             row["vector_to_bare"] = row["vector"] / row["bare"]
             row["in_process_to_bare"] = row["in_process"] / row["bare"]
+        else:
+            row.update(_bullet_render(name, steps, args.envs, args.workers))
         rows[name] = {
-            k: round(v, 3 if k.endswith("bare") and "_" in k else 1) for k, v in row.items()
+            k: round(v, 3 if k.endswith(("bare", "full", "_ms")) and "_" in k else 1)
+            for k, v in row.items()
         }
-    render = _render_speedup()
     figures = {
         "settings": {
             "envs": args.envs,
@@ -160,9 +184,7 @@ def main(argv=None):
             "render": "160x120",
         },
         "steps_per_s": rows,
-        "reach_render_fps": {k: round(v, 1) for k, v in render.items()},
-        "reach_render_speedup": round(render["ours"] / render["default"], 2),
-        "target": "vector >= 0.8 x bare (ViZDoom)",
+        "target": "vector >= 0.8 x bare (ViZDoom); fast_to_full >= 3 (reach), >= 2 (loc)",
     }
     print(
         f"env-steps/s, random actions; vector = {args.envs} envs in {args.workers} workers, "
@@ -176,10 +198,14 @@ def main(argv=None):
             line += f"{r['in_process']:>9.0f}{r['bare']:>9.0f}"
             line += f"{r['vector_to_bare']:>10.2f}{r['in_process_to_bare']:>14.2f}"
         print(line)
-    print(
-        f"  reach render fps: default {render['default']:.0f}, ours {render['ours']:.0f} "
-        f"(x{figures['reach_render_speedup']})"
-    )
+    for name in ("loc", "reach"):
+        r = rows[name]
+        print(
+            f"  {name}: vector env {r['vector_full_render']:.0f} -> {r['vector_fast_render']:.0f}"
+            f" env-steps/s with the layered renderer (x{r['fast_to_full']:.2f}); one env, ms"
+            f" per step: render {r['full_render_ms']:.2f} -> {r['fast_render_ms']:.2f}, physics"
+            f" and the rest {r['full_other_ms']:.2f} -> {r['fast_other_ms']:.2f}"
+        )
     path = write_result(
         "bench_envs", figures, "python -m experiments.bench_envs", time.perf_counter() - t_start
     )

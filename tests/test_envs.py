@@ -229,3 +229,68 @@ def test_vector_env_bad_input():
             venv.step(np.array([0, 9]))
         with pytest.raises(ValueError, match=r"shape \(2,\)"):
             venv.step(np.array([0, 1, 2]))
+
+
+def _arm_near_cube(env, rng):
+    """Joint angles that put the gripper a little above the cube: the arm fills the view."""
+    import pybullet as pb
+
+    u = env.unwrapped
+    target = u._cube_pos + rng.uniform([-0.1, -0.1, 0.0], [0.1, 0.1, 0.3])
+    return pb.calculateInverseKinematics(
+        u._kuka, u._tips[0], target.tolist(), physicsClientId=u._client
+    )
+
+
+def _physics(env) -> tuple:
+    import pybullet as pb
+
+    u = env.unwrapped
+    if not hasattr(u, "_kuka"):
+        return tuple(u._target)
+    states = pb.getJointStates(u._kuka, u._joints, physicsClientId=u._client)
+    return tuple(s[:2] for s in states), tuple(u._effector())
+
+
+@pytest.mark.parametrize("name", ["loc", "reach"])
+def test_fast_render_draws_the_same_pictures_and_physics(name):
+    """The layered renderer against drawing the physics client itself: the same frames on the
+    same states (random actions, and for reach arm poses that fill the view), and the
+    physics, rewards and ends bit-identical."""
+    import pybullet as pb
+
+    full, fast = (envs.make(name, fast_render=f) for f in (False, True))
+    diffs, culled, arm_seen = [], 0, 0
+    rng = np.random.default_rng(0)
+    for ep in range(2):
+        frames = [e.reset(seed=ep)[0] for e in (full, fast)]
+        for _ in range(40):
+            diffs.append(np.abs(frames[0].astype(int) - frames[1].astype(int)).max(-1))
+            a = int(rng.integers(full.action_space.n))
+            (o1, *r1), (o2, *r2) = full.step(a), fast.step(a)
+            assert r1[:3] == r2[:3] and _physics(full) == _physics(fast)
+            assert r1[3].get("distance") == r2[3].get("distance")
+            frames = [o1, o2]
+            if name == "reach":
+                culled += not any(fast.unwrapped._shown.values())
+            if r1[1] or r1[2]:
+                break
+    if name == "reach":
+        for _ in range(12):
+            q = _arm_near_cube(full, rng)
+            for e in (full, fast):
+                u = e.unwrapped
+                for j, v in zip(u._joints, q, strict=True):
+                    pb.resetJointState(u._kuka, j, v, physicsClientId=u._client)
+                u._observe()
+            diffs.append(np.abs(full.render().astype(int) - fast.render().astype(int)).max(-1))
+            arm_seen += not np.array_equal(
+                fast.render(), next(iter(fast.unwrapped._layers.values()))[0]
+            )
+        assert culled > 0 and arm_seen > 6  # both paths of the fast renderer were exercised
+    d = np.stack(diffs)
+    assert d.mean() <= 0.05 and np.percentile(d, 99) == 0, (d.mean(), d.max())
+    full.close()
+    fast.close()
+    with pytest.raises(ValueError, match="fast_render must be True or False"):
+        envs.make(name, fast_render="yes")

@@ -1,6 +1,13 @@
 """The paper's two PyBullet tasks (section 4.2), built from its description with pybullet_data.
 
 Both render with the CPU TinyRenderer (no GUI, no OpenGL) at ``obs_size`` x ``obs_size``.
+TinyRenderer's cost is per covered pixel (the textured floor and table fill most of a frame) and
+per triangle (the arm's visual meshes have about 15k, drawn even when out of view), not per
+object. So by default (``fast_render=True``) a frame is drawn as two layers in render-only
+clients and composited by depth: the scenery that never moves under a given camera, drawn once
+and cached, and the moving part (loc: the cube; reach: the arm, posed from the physics client),
+drawn only when its bounding box meets the view. Physics runs in its own client, untouched, so
+it is bit-identical either way; ``fast_render=False`` draws the physics client itself, as before.
 Where the paper is silent, the choices are the constants in :data:`SCENE` below, in one place:
 
 - Localization: a white 5 cm cube on a 1.5 x 1.0 m table; a camera at a fixed eye point pans by
@@ -49,45 +56,96 @@ SCENE = {
 }
 
 _RENDER_FLAGS = pb.ER_NO_SEGMENTATION_MASK
+# Added to the arm's collision boxes before the view test: its visual meshes lie within them.
+_CULL_MARGIN = 0.05
+
+
+def _new_client() -> int:
+    c = pb.connect(pb.DIRECT)
+    pb.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=c)
+    return c
+
+
+def _load_scenery(c: int) -> None:
+    pb.loadURDF("plane.urdf", physicsClientId=c)
+    pb.loadURDF("table/table.urdf", SCENE["table_pos"], physicsClientId=c)
+
+
+def _load_cube(c: int) -> int:
+    cube = pb.loadURDF("cube_small.urdf", [1.0, 0.0, SCENE["cube_z"]], physicsClientId=c)
+    pb.changeVisualShape(cube, -1, rgbaColor=[1, 1, 1, 1], textureUniqueId=-1, physicsClientId=c)
+    return cube
+
+
+def _draw(c: int, size: int, view, proj) -> tuple[np.ndarray, np.ndarray]:
+    """One TinyRenderer frame of client ``c``: uint8[size, size, 3] and its depth buffer."""
+    _, _, rgba, depth, _ = pb.getCameraImage(
+        size,
+        size,
+        view,
+        proj,
+        shadow=0,
+        renderer=pb.ER_TINY_RENDERER,
+        flags=_RENDER_FLAGS,
+        physicsClientId=c,
+    )
+    rgb = np.asarray(rgba, np.uint8).reshape(size, size, 4)[..., :3].copy()
+    return rgb, np.asarray(depth, np.float32).reshape(size, size)
+
+
+def _composite(back: tuple, front: tuple) -> np.ndarray:
+    """The nearer of two layers per pixel, as one z-buffered frame of both would be."""
+    return np.where((front[1] < back[1])[..., None], front[0], back[0])
+
+
+def _in_view(lo: np.ndarray, hi: np.ndarray, view, proj) -> bool:
+    """Whether the box [lo, hi] may meet the view frustum: False if all 8 corners lie beyond
+    one clip plane (each plane is linear in homogeneous coordinates, so that is exact for a
+    box behind the camera too)."""
+    m = np.asarray(proj, np.float64).reshape(4, 4).T @ np.asarray(view, np.float64).reshape(4, 4).T
+    corners = np.array(np.meshgrid(*zip(lo, hi, strict=True), indexing="ij")).reshape(3, -1)
+    clip = m @ np.vstack([corners, np.ones((1, 8))])
+    x, y, z, w = clip
+    return not any(np.all(p < 0) for p in (w - x, w + x, w - y, w + y, w - z, w + z))
 
 
 class _BulletEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"]}
 
-    def __init__(self, obs_size: int = 64, render_mode: str | None = None):
+    def __init__(self, obs_size: int = 64, render_mode: str | None = None, fast_render=True):
         if isinstance(obs_size, bool) or not isinstance(obs_size, int) or obs_size < 8:
             raise ValueError(f"obs_size must be an int >= 8, got {obs_size!r}")
+        if not isinstance(fast_render, bool):
+            raise ValueError(f"fast_render must be True or False, got {fast_render!r}")
         self.obs_size = obs_size
         self.render_mode = render_mode
+        self.fast_render = fast_render
         self.observation_space = gym.spaces.Box(0, 255, (obs_size, obs_size, 3), np.uint8)
         self._client = None
+        self._clients: list[int] = []
         self._proj = pb.computeProjectionMatrixFOV(SCENE["fov"], 1.0, 0.05, 5.0)
+        self._layers: dict = {}  # static layer key -> (rgb, depth)
 
     def _connect(self):
-        self._client = pb.connect(pb.DIRECT)
-        pb.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=self._client)
-        pb.loadURDF("plane.urdf", physicsClientId=self._client)
-        pb.loadURDF("table/table.urdf", SCENE["table_pos"], physicsClientId=self._client)
-        self._cube = pb.loadURDF(
-            "cube_small.urdf", [1.0, 0.0, SCENE["cube_z"]], physicsClientId=self._client
-        )
-        pb.changeVisualShape(
-            self._cube, -1, rgbaColor=[1, 1, 1, 1], textureUniqueId=-1, physicsClientId=self._client
-        )
+        self._client = _new_client()
+        self._clients = [self._client]
+        _load_scenery(self._client)
+        self._cube = _load_cube(self._client)
+        if self.fast_render:
+            self._static, self._moving = _new_client(), _new_client()
+            self._clients += [self._static, self._moving]
 
     def _render(self, eye, target) -> np.ndarray:
         view = pb.computeViewMatrix(eye, target, [0, 0, 1])
-        _, _, rgba, _, _ = pb.getCameraImage(
-            self.obs_size,
-            self.obs_size,
-            view,
-            self._proj,
-            shadow=0,
-            renderer=pb.ER_TINY_RENDERER,
-            flags=_RENDER_FLAGS,
-            physicsClientId=self._client,
-        )
-        return np.asarray(rgba, np.uint8).reshape(self.obs_size, self.obs_size, 4)[..., :3].copy()
+        if not self.fast_render:
+            return _draw(self._client, self.obs_size, view, self._proj)[0]
+        key = self._layer_key(target)
+        if key not in self._layers:
+            self._layers[key] = _draw(self._static, self.obs_size, view, self._proj)
+        back = self._layers[key]
+        if not self._moving_in_view(view):
+            return back[0].copy()
+        return _composite(back, _draw(self._moving, self.obs_size, view, self._proj))
 
     def _check_action(self, action):
         if not self.action_space.contains(action):
@@ -113,22 +171,41 @@ class _BulletEnv(gym.Env):
         return self._obs.copy()
 
     def close(self):
-        if self._client is not None:
-            pb.disconnect(self._client)
-            self._client = None
+        for c in self._clients:
+            pb.disconnect(c)
+        self._clients, self._client = [], None
 
 
 class LocalizationEnv(_BulletEnv):
     """Centre a pan camera on a white cube. uint8[64, 64, 3] frames, Discrete(9)."""
 
-    def __init__(self, obs_size: int = 64, render_mode: str | None = None):
-        super().__init__(obs_size, render_mode)
+    def __init__(self, obs_size: int = 64, render_mode: str | None = None, fast_render=True):
+        super().__init__(obs_size, render_mode, fast_render)
         self.action_space = gym.spaces.Discrete(9)
         self._max_steps = SCENE["loc_max_steps"]
+
+    def _connect(self):
+        super()._connect()
+        if self.fast_render:
+            # Floor and table under each camera target (a 0.1 grid: at most 15 x 13 of them)
+            # are drawn once; only the cube is drawn every step.
+            _load_scenery(self._static)
+            self._moving_cube = _load_cube(self._moving)
+
+    def _layer_key(self, target):
+        return tuple(target)
+
+    def _moving_in_view(self, view) -> bool:
+        return True
 
     def _observe(self):
         tz = SCENE["table_z"]
         self._obs = self._render(SCENE["loc_eye"], [*self._target, tz])
+
+    def _cubes(self):
+        yield self._client, self._cube
+        if self.fast_render:
+            yield self._moving, self._moving_cube
 
     def _centred(self) -> bool:
         return bool(np.all(np.abs(self._target - self._cube_xy) <= SCENE["loc_tolerance"] + 1e-9))
@@ -144,12 +221,10 @@ class LocalizationEnv(_BulletEnv):
             )
             if not self._centred():
                 break
-        pb.resetBasePositionAndOrientation(
-            self._cube,
-            [*self._cube_xy, SCENE["cube_z"]],
-            [0, 0, 0, 1],
-            physicsClientId=self._client,
-        )
+        for c, cube in self._cubes():
+            pb.resetBasePositionAndOrientation(
+                cube, [*self._cube_xy, SCENE["cube_z"]], [0, 0, 0, 1], physicsClientId=c
+            )
         self._steps, self._return = 0, 0.0
         self._observe()
         return self._obs.copy(), {"native_reward": 0.0}
@@ -175,8 +250,8 @@ class ReachingEnv(_BulletEnv):
     uint8[64, 64, 3] frames, Discrete(25).
     """
 
-    def __init__(self, obs_size: int = 64, render_mode: str | None = None):
-        super().__init__(obs_size, render_mode)
+    def __init__(self, obs_size: int = 64, render_mode: str | None = None, fast_render=True):
+        super().__init__(obs_size, render_mode, fast_render)
         self.action_space = gym.spaces.Discrete(25)
         self._max_steps = SCENE["reach_max_steps"]
 
@@ -209,6 +284,43 @@ class ReachingEnv(_BulletEnv):
         self._hi = np.where(unlimited, np.pi, hi)
         names = {i[12].decode(): i[0] for i in infos}
         self._tips = (names["left_finger_tip"], names["right_finger_tip"])
+        self._links = range(-1, len(infos))
+        if self.fast_render:
+            # The camera is locked on the cube, so floor, table and cube are one picture per
+            # episode; the arm, drawn alone, is posed from the physics client when in view.
+            _load_scenery(self._static)
+            self._static_cube = _load_cube(self._static)
+            self._arm = pb.loadSDF(
+                "kuka_iiwa/kuka_with_gripper2.sdf", physicsClientId=self._moving
+            )[0]
+            visuals = pb.getVisualShapeData(self._arm, physicsClientId=self._moving)
+            self._rgba = {v[1]: v[7] for v in visuals}  # link -> its material colour
+            self._shown: dict = {}
+
+    def _layer_key(self, target):
+        return tuple(target)
+
+    def _moving_in_view(self, view) -> bool:
+        """Poses the render client's arm from the physics client, each link shown only if its
+        box meets the view (a link with alpha 0 costs TinyRenderer nothing); False if none."""
+        c, m = self._client, self._moving
+        shown = [
+            _in_view(np.subtract(lo, _CULL_MARGIN), np.add(hi, _CULL_MARGIN), view, self._proj)
+            for lo, hi in (pb.getAABB(self._kuka, link, physicsClientId=c) for link in self._links)
+        ]
+        for link, show in zip(self._links, shown, strict=True):
+            if show != self._shown.get(link) and link in self._rgba:
+                rgba = self._rgba[link] if show else (*self._rgba[link][:3], 0.0)
+                pb.changeVisualShape(self._arm, link, rgbaColor=rgba, physicsClientId=m)
+            self._shown[link] = show
+        if not any(shown):
+            return False
+        pos, orn = pb.getBasePositionAndOrientation(self._kuka, physicsClientId=c)
+        pb.resetBasePositionAndOrientation(self._arm, pos, orn, physicsClientId=m)
+        states = pb.getJointStates(self._kuka, self._joints, physicsClientId=c)
+        for j, (q, *_) in zip(self._joints, states, strict=True):
+            pb.resetJointState(self._arm, j, q, physicsClientId=m)
+        return True
 
     def _drive(self):
         """Position control of the 12 joints towards ``self._q``."""
@@ -245,6 +357,14 @@ class ReachingEnv(_BulletEnv):
         pb.resetBasePositionAndOrientation(
             self._cube, self._cube_pos.tolist(), [0, 0, 0, 1], physicsClientId=c
         )
+        if self.fast_render:
+            self._layers.clear()
+            pb.resetBasePositionAndOrientation(
+                self._static_cube,
+                self._cube_pos.tolist(),
+                [0, 0, 0, 1],
+                physicsClientId=self._static,
+            )
         self._steps, self._return = 0, 0.0
         self._observe()
         return self._obs.copy(), {"native_reward": 0.0}
