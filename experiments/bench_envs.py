@@ -23,7 +23,7 @@ import time
 
 import numpy as np
 
-from experiments._bench import write_result
+from experiments._bench import RESULTS, write_result
 from vrbfn_jax import envs
 from vrbfn_jax.envs.doom import SCENARIOS, TIME_LIMIT_TICS, new_game
 from vrbfn_jax.envs.vector import VectorEnv
@@ -147,6 +147,57 @@ def _bullet_render(name, steps, n, workers):
     return row
 
 
+def side_by_side(path, seed=0):
+    """A picture of the same states drawn both ways (loc: random actions; reach: random
+    actions, then joint angles that put the gripper above the cube), and their difference."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import pybullet as pb
+
+    rng = np.random.default_rng(seed)
+    shots = []
+    for name in ("loc", "reach"):
+        pair = [envs.make(name, fast_render=f) for f in (False, True)]
+        for e in pair:
+            e.reset(seed=seed)
+        for k in range(3):
+            for _ in range(5):
+                a = int(rng.integers(pair[0].action_space.n))
+                for e in pair:
+                    e.step(a)
+            if name == "reach" and k > 0:
+                u = pair[0].unwrapped
+                target = u._cube_pos + rng.uniform([-0.1, -0.1, 0.05], [0.1, 0.1, 0.25])
+                q = pb.calculateInverseKinematics(
+                    u._kuka, u._tips[0], target.tolist(), physicsClientId=u._client
+                )
+                for e in pair:
+                    w = e.unwrapped
+                    for j, v in zip(w._joints, q, strict=True):
+                        pb.resetJointState(w._kuka, j, v, physicsClientId=w._client)
+                    w._observe()
+            shots.append((name, pair[0].render(), pair[1].render()))
+        for e in pair:
+            e.close()
+    fig, axes = plt.subplots(3, len(shots), figsize=(2 * len(shots), 6.4))
+    for col, (name, full, fast) in enumerate(shots):
+        diff = np.abs(full.astype(int) - fast.astype(int)).max(-1)
+        for row, (img, title) in enumerate(
+            ((full, f"{name}: full"), (fast, f"{name}: fast"), (diff, f"|diff| max {diff.max()}"))
+        ):
+            ax = axes[row, col]
+            ax.imshow(img, vmin=0, vmax=255, cmap="gray" if row == 2 else None)
+            ax.set_title(title, fontsize=8)
+            ax.axis("off")
+    fig.suptitle("PyBullet frames: the physics client drawn (full) and the layered renderer (fast)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=4000, help="steps per ViZDoom measurement")
@@ -206,6 +257,7 @@ def main(argv=None):
             f" per step: render {r['full_render_ms']:.2f} -> {r['fast_render_ms']:.2f}, physics"
             f" and the rest {r['full_other_ms']:.2f} -> {r['fast_other_ms']:.2f}"
         )
+    print(f"  wrote {side_by_side(RESULTS / 'bullet_fast_render.png')}")
     path = write_result(
         "bench_envs", figures, "python -m experiments.bench_envs", time.perf_counter() - t_start
     )
