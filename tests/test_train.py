@@ -258,3 +258,17 @@ def test_help_documents_fields(tmp_path):
     assert out.returncode == 0
     for flag in ("--env", "--seed", "--steps", "--eval-episodes", "--ppo.lr", "--vrbfn.num-fields"):
         assert flag in out.stdout
+
+
+def test_summary_reports_success_and_the_table_2_outcome():
+    from vrbfn_jax import evaluate
+
+    eps = [
+        {"native_return": r, "return": r, "length": 10, "success": r > 0}
+        for r in (0.9, -4, -4, 0.8)
+    ]
+    out = evaluate.summarise(eps, with_success=True)
+    assert out["episodes"] == 4 and out["success_rate"] == 0.5
+    assert out["outcome"] == {"mean": 0.0, "std": 1.0}
+    assert out["native_return"]["mean"] == pytest.approx(-1.575)
+    assert "outcome" not in evaluate.summarise(eps, with_success=False)

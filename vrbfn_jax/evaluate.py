@@ -15,6 +15,10 @@ EVAL_BRANCH = 1
 
 
 def summarise(episodes: list[dict], with_success: bool) -> dict:
+    """Mean and std of each episode statistic. ``with_success`` (the PyBullet tasks) adds the
+    success rate and the outcome, +1 for a success and -1 for a failure: the paper's Table 2
+    kuka cells (CNN exactly -1, Auto -0.98 +- 0.15) fit that figure and not the per-step sum,
+    whose failed episode is 200 x -0.02 = -4."""
     out = {"episodes": len(episodes)}
     for key in ("native_return", "return", "length"):
         vals = np.array([ep[key] for ep in episodes], np.float64)
@@ -23,7 +27,13 @@ def summarise(episodes: list[dict], with_success: bool) -> dict:
             "std": float(vals.std()) if len(vals) else float("nan"),
         }
     if with_success:
-        out["success_rate"] = float(np.mean([ep.get("success", False) for ep in episodes]))
+        wins = np.array([ep.get("success", False) for ep in episodes], bool)
+        out["success_rate"] = float(wins.mean()) if len(wins) else float("nan")
+        outcome = np.where(wins, 1.0, -1.0)
+        out["outcome"] = {
+            "mean": float(outcome.mean()) if len(wins) else float("nan"),
+            "std": float(outcome.std()) if len(wins) else float("nan"),
+        }
     return out
 
 

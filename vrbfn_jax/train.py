@@ -196,7 +196,8 @@ def _format_eval(ev: dict) -> str:
         f"length {ev['length']['mean']:.1f}"
     )
     if "success_rate" in ev:
-        text += f", success {ev['success_rate']:.1%}"
+        o = ev["outcome"]
+        text += f", success {ev['success_rate']:.1%} (outcome {o['mean']:.2f} +- {o['std']:.2f})"
     return text
 
 
