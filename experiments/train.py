@@ -21,6 +21,7 @@ import io
 import sys
 
 from vrbfn_jax import config as C
+from vrbfn_jax.rundir import CheckpointError
 
 
 def _one_line_tyro_error(text: str) -> str:
@@ -72,6 +73,9 @@ def main(argv: list[str] | None = None) -> int:
     except C.ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    except CheckpointError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
     return {"finished": 0, "already_done": 0, "nonfinite": 1, "interrupted": 130}[outcome.status]
 
 

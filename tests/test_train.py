@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import chex
 import jax
 import numpy as np
 import pytest
@@ -242,6 +243,7 @@ def test_simulator_killed_mid_run_is_restarted_and_logged(tmp_path, monkeypatch)
         ),
         (["--seed", "abc"], "--seed"),
         (["--steps", "0"], "STEPS must be > 0"),
+        (["--seed=-1"], "SEED must be >= 0, got -1"),
         (["--eval-policy", "max"], "valid: greedy, sample"),
     ],
 )
@@ -272,3 +274,39 @@ def test_summary_reports_success_and_the_table_2_outcome():
     assert out["outcome"] == {"mean": 0.0, "std": 1.0}
     assert out["native_return"]["mean"] == pytest.approx(-1.575)
     assert "outcome" not in evaluate.summarise(eps, with_success=False)
+
+
+def _corrupt(ckpt_dir: Path, update: int) -> None:
+    for f in (ckpt_dir / str(update)).rglob("*"):
+        if f.is_file() and "meta" not in f.parts:
+            f.write_bytes(b"not a checkpoint")
+
+
+def test_a_corrupt_checkpoint_is_skipped_for_the_newest_good_one(tmp_path, monkeypatch, capsys):
+    """The newest checkpoint unreadable: a warning names it, the run resumes from the one
+    before and ends bit-identical to an uninterrupted run; none readable: one line, exit 1."""
+    plain = T.train(_cfg(tmp_path / "a", eval_episodes=0), log=_quiet, progress=False)
+    cfg = _cfg(tmp_path / "b", eval_episodes=0)
+    monkeypatch.setenv("VRBFN_FAULT", "sigint@5")
+    assert T.train(cfg, log=_quiet, progress=False).status == "interrupted"
+    monkeypatch.delenv("VRBFN_FAULT")
+    path = rundir.run_path(cfg)
+    _corrupt(path / "checkpoints", 5)
+    logged = []
+    assert T.train(cfg, log=logged.append, progress=False).status == "finished"
+    warning = next(m for m in logged if m.startswith("warning"))
+    assert "checkpoint at update 5" in warning and "trying an older one" in warning
+    assert any(m.startswith("resuming from the checkpoint at update 4") for m in logged)
+    chex.assert_trees_all_equal(_final_params(plain.path, cfg)[0], _final_params(path, cfg)[0])
+
+    # Every checkpoint of an unfinished run unreadable.
+    args = [*SMALL, "--eval-episodes", "0", "--runs", str(tmp_path / "c")]
+    monkeypatch.setenv("VRBFN_FAULT", "sigint@3")
+    assert T.train(cli.parse(args), log=_quiet, progress=False).status == "interrupted"
+    monkeypatch.delenv("VRBFN_FAULT")
+    for update in (2, 3):
+        _corrupt(rundir.run_path(cli.parse(args)) / "checkpoints", update)
+    capsys.readouterr()
+    assert cli.main(args) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "none of the checkpoints" in err, err

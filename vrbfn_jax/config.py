@@ -162,6 +162,8 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         raise ConfigError(
             f"unknown eval policy {cfg.eval_policy!r}; valid: {', '.join(EVAL_POLICIES)}"
         )
+    if cfg.seed < 0 or cfg.auto.seed < 0:
+        raise ConfigError(f"SEED must be >= 0, got {cfg.seed if cfg.seed < 0 else cfg.auto.seed}")
     positive = ("steps", "num_envs", "rollout_steps", "checkpoint_every")
     for name in positive:
         if getattr(cfg, name) <= 0:

@@ -128,6 +128,10 @@ def read_metrics(path: Path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
+class CheckpointError(RuntimeError):
+    """No checkpoint of a run can be read."""
+
+
 class Checkpoints:
     """Orbax checkpoints of a pytree (the trainer's ``{"state", "fixed", "key"}``) plus JSON
     counters, by update. A typed PRNG ``key`` entry is stored as its raw data."""
@@ -165,6 +169,31 @@ class Checkpoints:
         if "key" in tree:
             tree["key"] = jax.random.wrap_key_data(np.asarray(tree["key"]))
         return tree, dict(out["meta"])
+
+    def restore_latest(self, like, log=print) -> tuple[int, dict, dict] | None:
+        """``(update, tree, meta)`` of the newest readable checkpoint, or None if there is none.
+
+        An unreadable one (a crash mid-write, a damaged disk) is named in a warning and the one
+        before it is tried; if none can be read, :class:`CheckpointError` says so in one line.
+        """
+        steps = sorted(self._mgr.all_steps(), reverse=True)
+        for update in steps:
+            try:
+                tree, meta = self.restore(update, like)
+            except Exception as err:  # noqa: BLE001 - Orbax raises many kinds for bad data
+                reason = str(err).strip().splitlines()[0][:160] if str(err).strip() else ""
+                log(
+                    f"warning: the checkpoint at update {update} ({self.dir / str(update)}) "
+                    f"cannot be read ({type(err).__name__}: {reason}); trying an older one"
+                )
+                continue
+            return update, tree, meta
+        if steps:
+            raise CheckpointError(
+                f"none of the checkpoints in {self.dir} (updates {', '.join(map(str, steps))}) "
+                "can be read; remove that folder to start the run afresh"
+            )
+        return None
 
     def close(self) -> None:
         self._mgr.close()

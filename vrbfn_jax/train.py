@@ -305,11 +305,11 @@ def train(cfg: C.TrainConfig, log=print, progress: bool | None = None) -> Outcom
 
     ckpt = rundir.Checkpoints(path)
     resume = Resume(0, agent.state, agent.fixed, agent.key, {"episodes": 0, "restarts": 0})
-    latest = ckpt.latest()
-    if latest is not None:
-        tree, meta = ckpt.restore(
-            latest, {"state": agent.state, "fixed": agent.fixed, "key": agent.key}
-        )
+    found = ckpt.restore_latest(
+        {"state": agent.state, "fixed": agent.fixed, "key": agent.key}, log=log
+    )
+    if found is not None:
+        _, tree, meta = found
         resume = Resume(int(meta["update"]), tree["state"], tree["fixed"], tree["key"], meta)
         log(
             f"resuming from the checkpoint at update {resume.update} "
