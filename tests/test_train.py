@@ -5,6 +5,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import chex
@@ -310,3 +311,23 @@ def test_a_corrupt_checkpoint_is_skipped_for_the_newest_good_one(tmp_path, monke
     assert cli.main(args) == 1
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "none of the checkpoints" in err, err
+
+
+def _engines() -> set[int]:
+    import psutil
+
+    return {p.pid for p in psutil.process_iter(["name"]) if p.info["name"] == "vizdoom"}
+
+
+@pytest.mark.parametrize("workers", ["0", "2"])
+def test_a_killed_trainer_leaves_no_simulator_behind(tmp_path, workers):
+    """SIGKILL gives the trainer no chance to close its games: the watchdog (``envs.reaper``)
+    must, in the threaded mode (engines are the trainer's children) and the worker mode."""
+    before = _engines()
+    args = [*SMALL, "--eval-episodes", "0", "--num-workers", workers, "--runs", str(tmp_path)]
+    out = _run_cli(args, tmp_path, {"VRBFN_FAULT": "kill@1"})
+    assert out.returncode == -9, out.stderr
+    deadline = time.monotonic() + 15
+    while (left := _engines() - before) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not left, f"{len(left)} ViZDoom engines outlived the trainer"

@@ -25,6 +25,7 @@ import gymnasium as gym
 import numpy as np
 import vizdoom as vzd
 
+from vrbfn_jax.envs import reaper
 from vrbfn_jax.envs.image import resize_bilinear
 
 TIME_LIMIT_TICS = 2100
@@ -102,7 +103,8 @@ def new_game(scenario: Scenario, resolution=(160, 120), render_hud: bool = True)
     game.set_available_buttons([getattr(vzd.Button, b) for b in scenario.buttons])
     game.set_available_game_variables([vzd.GameVariable.KILLCOUNT])
     game.set_mode(vzd.Mode.PLAYER)
-    with _terminal_interrupts_ignored():
+    # The engine is a child process: the watchdog kills it if this process dies unclosed.
+    with _terminal_interrupts_ignored(), reaper.adopting("vizdoom"):
         game.init()
     return game
 
