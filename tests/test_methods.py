@@ -50,6 +50,19 @@ def test_col2im_conv_transpose_matches_lax(k, s, size):
     got = layer.apply(p, y)
     assert got.shape == (2, (size - 1) * s + k, (size - 1) * s + k, 5)
     np.testing.assert_allclose(got, want, atol=1e-5)
+    # The hand-written gradient (col2im's transpose is im2col) against autodiff of lax's, with
+    # a non-constant cotangent, as a reconstruction loss gives.
+    target = jax.random.normal(jax.random.key(3), got.shape)
+
+    def loss(apply):
+        return lambda p, y: jnp.mean((apply(p, y) - target) ** 2)
+
+    ref = lambda p, y: cnn.conv_transpose_reference(  # noqa: E731
+        y, p["params"]["kernel"], p["params"]["bias"], s
+    )
+    g_ours = jax.grad(loss(layer.apply), argnums=(0, 1))(p, y)
+    g_lax = jax.grad(loss(ref), argnums=(0, 1))(p, y)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, atol=1e-5), g_ours, g_lax)
 
 
 def test_encoder_decoder_shapes():

@@ -14,6 +14,7 @@ gradients are slices and pads. :func:`conv_reference` and :func:`conv_transpose_
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from typing import ClassVar
 
@@ -52,23 +53,50 @@ def patches(x: jax.Array, kernel: int, stride: int) -> jax.Array:
     return jnp.concatenate(cols, axis=-1)
 
 
+def _overlap_add(cols: jax.Array, kernel: int, stride: int, channels: int) -> jax.Array:
+    s, q = stride, -(-kernel // stride)  # taps per block side: kernel = q * s after padding
+    lead, nl = cols.shape[:-3], cols.ndim - 3
+    h, w = cols.shape[-3], cols.shape[-2]
+    c = cols.reshape(*cols.shape[:-1], kernel, kernel, channels)
+    extra = q * s - kernel
+    c = jnp.pad(c, [(0, 0)] * (nl + 2) + [(0, extra), (0, extra), (0, 0)])
+    c = c.reshape(*lead, h, w, q, s, q, s, channels)
+    # Tap (a*s + r) of input cell y lands on output row s*(y + a) + r: block y + a, offset r.
+    # So the output, as blocks of s x s, is a sum of q*q shifted copies.
+    out = sum(
+        jnp.pad(
+            c[..., a, :, b, :, :], [(0, 0)] * nl + [(a, q - 1 - a), (b, q - 1 - b)] + [(0, 0)] * 3
+        )
+        for a in range(q)
+        for b in range(q)
+    )
+    hb, wb = h + q - 1, w + q - 1
+    out = jnp.moveaxis(out, -3, -4).reshape(*lead, hb * s, wb * s, channels)
+    return out[..., : (h - 1) * s + kernel, : (w - 1) * s + kernel, :]
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(1, 2, 3))
 def overlap_add(cols: jax.Array, kernel: int, stride: int, channels: int) -> jax.Array:
     """col2im, the transpose of :func:`patches`: ``[..., h, w, k*k*C] -> [..., H, W, C]`` with
-    ``H = (h - 1) * stride + kernel``."""
-    cols = cols.reshape(*cols.shape[:-1], kernel, kernel, channels)
-    lead = [(0, 0, 0)] * (cols.ndim - 5)
-    # Each kernel tap lands on a strided grid: a pad with interior stride - 1 puts it there
-    # (a chain of scatter-adds instead sends XLA's simplifier into a loop).
-    parts = [
-        jax.lax.pad(
-            cols[..., i, j, :],
-            jnp.zeros((), cols.dtype),
-            [*lead, (i, kernel - 1 - i, stride - 1), (j, kernel - 1 - j, stride - 1), (0, 0, 0)],
-        )
-        for i in range(kernel)
-        for j in range(kernel)
-    ]
-    return sum(parts[1:], parts[0])
+    ``H = (h - 1) * stride + kernel``.
+
+    Written as q*q shifted adds of s x s blocks (q = ceil(kernel / stride)), not k*k strided
+    pads, and differentiated by hand: its transpose is :func:`patches`. Left to autodiff, XLA's
+    CPU backend fused the pads into the loss gradient and redid them per tap: one step of auto's
+    pretraining (batch 256) took 22 s, against 0.4 s now.
+    """
+    return _overlap_add(cols, kernel, stride, channels)
+
+
+def _overlap_add_fwd(cols, kernel, stride, channels):
+    return _overlap_add(cols, kernel, stride, channels), None
+
+
+def _overlap_add_bwd(kernel, stride, channels, _, g):
+    return (patches(g, kernel, stride),)
+
+
+overlap_add.defvjp(_overlap_add_fwd, _overlap_add_bwd)
 
 
 class Conv(nn.Module):
