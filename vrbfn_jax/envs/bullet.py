@@ -139,7 +139,7 @@ class _BulletEnv(gym.Env):
         view = pb.computeViewMatrix(eye, target, [0, 0, 1])
         if not self.fast_render:
             return _draw(self._client, self.obs_size, view, self._proj)[0]
-        key = self._layer_key(target)
+        key = self._key = self._layer_key(target)  # the scenery layer under this frame
         if key not in self._layers:
             self._layers[key] = _draw(self._static, self.obs_size, view, self._proj)
         back = self._layers[key]
