@@ -13,6 +13,8 @@ from pathlib import Path
 
 import jax
 
+from vrbfn_jax import rundir
+
 RESULTS = Path(__file__).resolve().parent.parent / "results"
 
 
@@ -70,6 +72,7 @@ def machine() -> dict:
     return {
         "platform": platform.platform(),
         "processor": platform.processor() or platform.machine(),
+        "cpu": rundir.cpu_model(),
         "cpu_count": os.cpu_count(),
         "jax_backend": jax.default_backend(),
         "jax_devices": [str(d) for d in jax.devices()],

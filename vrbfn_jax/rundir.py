@@ -57,7 +57,7 @@ def _git_commit() -> str:
         return "unknown"
 
 
-def _cpu_model() -> str:
+def cpu_model() -> str:
     """The CPU's model name (machines of this project differ: Intel or AMD)."""
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -75,7 +75,7 @@ def write_config(path: Path, cfg: C.TrainConfig) -> None:
         "commit": _git_commit(),
         "machine": {
             "platform": platform.platform(),
-            "cpu": _cpu_model(),
+            "cpu": cpu_model(),
             "cpu_count": os.cpu_count(),
             "jax_backend": jax.default_backend(),
             "jax_version": jax.__version__,
