@@ -10,7 +10,7 @@ the physics client drawn directly, alternated in the same run, and one env's ste
 rendering and the rest.
 Writes ``results/bench_envs.json``.
 
-    python -m experiments.bench_envs [--steps 4000] [--envs 8] [--workers 2]
+    python -m experiments.bench_envs [--steps 4000] [--bullet-steps 8000] [--envs 8] [--workers 2]
 """
 
 from __future__ import annotations
@@ -201,7 +201,12 @@ def side_by_side(path, seed=0):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=4000, help="steps per ViZDoom measurement")
-    ap.add_argument("--bullet-steps", type=int, default=800)
+    ap.add_argument(
+        "--bullet-steps",
+        type=int,
+        default=8000,
+        help="steps per PyBullet measurement: enough to warm the scenery cache, as training does",
+    )
     ap.add_argument("--envs", type=int, default=8)
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args(argv)
