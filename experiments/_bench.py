@@ -57,11 +57,12 @@ def git_commit() -> str:
             check=True,
             cwd=Path(__file__).parent,
         )
+        # Code only: a benchmark rewrites results/ itself, which must not mark the next dirty.
         dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"],
+            ["git", "status", "--porcelain", "--untracked-files=no", "--", ".", ":!results"],
             capture_output=True,
             text=True,
-            cwd=Path(__file__).parent,
+            cwd=RESULTS.parent,
         ).stdout.strip()
         return out.stdout.strip() + ("-dirty" if dirty else "")
     except (OSError, subprocess.CalledProcessError):
