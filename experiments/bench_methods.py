@@ -29,7 +29,6 @@ from vrbfn_jax import config as C
 from vrbfn_jax import resnet
 
 TARGETS = {"frozen": 0.5, "cnn": 0.4}  # the floors, as ratios to vrbfn
-FROZEN = ("vrbfn", "auto", "cnn_rdm", "resnet")
 
 
 def random_resnet_weights(path: Path, seed: int = 0) -> Path:
@@ -122,7 +121,7 @@ def main(argv=None):
     print(f"  {'method':<9} {'steps/s':>8} {'x vrbfn':>8} {'target':>7}   sim / act / learn")
     for m, f in per.items():
         f["ratio_to_vrbfn"] = round(f["end_to_end_steps_per_s"] / base, 3)
-        floor = TARGETS["frozen"] if m in FROZEN else TARGETS["cnn"]
+        floor = TARGETS["cnn"] if m in C.TRAINABLE else TARGETS["frozen"]
         f["target_ratio"] = None if m == "vrbfn" else floor
         ts = f["time_share"]
         print(

@@ -45,29 +45,28 @@ def _oracle_action(env) -> int:
     """The action whose outcome is nearest the goal, tried from a saved physics state."""
     u = env.unwrapped
     saved = pb.saveState(physicsClientId=u._client)
-    snapshot = (u._steps, u._return, u._target.copy() if hasattr(u, "_target") else None)
+    steps, ret = u._steps, u._return
+    target = u._target.copy() if hasattr(u, "_target") else None
     q = u._q.copy() if hasattr(u, "_q") else None
-    best, best_d = 0, np.inf
-    for a in range(u.action_space.n):
+
+    def restore():
         pb.restoreState(saved, physicsClientId=u._client)
-        u._steps, u._return = snapshot[0], snapshot[1]
-        if snapshot[2] is not None:
-            u._target = snapshot[2].copy()
+        u._steps, u._return = steps, ret
+        if target is not None:
+            u._target = target.copy()
         if q is not None:
             u._q = q.copy()
             u._drive()
+
+    best, best_d = 0, np.inf
+    for a in range(u.action_space.n):
+        restore()
         _, _, te, _, _ = u.step(a)
         d = -np.inf if te else _distance(u)
         if d < best_d:
             best, best_d = a, d
-    pb.restoreState(saved, physicsClientId=u._client)
+    restore()
     pb.removeState(saved, physicsClientId=u._client)
-    u._steps, u._return = snapshot[0], snapshot[1]
-    if snapshot[2] is not None:
-        u._target = snapshot[2].copy()
-    if q is not None:
-        u._q = q.copy()
-        u._drive()
     return best
 
 

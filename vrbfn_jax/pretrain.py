@@ -191,8 +191,9 @@ def ensure(cfg: C.TrainConfig, log=print, progress: bool | None = None) -> Path:
     ckpt = rundir.Checkpoints(path)
     history = {"epoch": [0], "train": [None], "heldout": [heldout_loss(params)]}
     start = 0
-    if ckpt.latest() is not None:
-        tree, meta = ckpt.restore(ckpt.latest(), {"params": params, "opt": opt_state})
+    found = ckpt.restore_latest({"params": params, "opt": opt_state}, log=log)
+    if found is not None:
+        _, tree, meta = found
         params, opt_state = tree["params"], tree["opt"]
         start, history = int(meta["epoch"]), meta["history"]
         log(f"auto: resuming pretraining after epoch {start}")

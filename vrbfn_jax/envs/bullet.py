@@ -98,15 +98,16 @@ def _composite(back: tuple, front: tuple) -> np.ndarray:
     return np.where((front[1] < back[1])[..., None], front[0], back[0])
 
 
-def _in_view(lo: np.ndarray, hi: np.ndarray, view, proj) -> bool:
-    """Whether the box [lo, hi] may meet the view frustum: False if all 8 corners lie beyond
-    one clip plane (each plane is linear in homogeneous coordinates, so that is exact for a
-    box behind the camera too)."""
+def _in_view(lo: np.ndarray, hi: np.ndarray, view, proj) -> np.ndarray:
+    """Whether each box ``[lo[i], hi[i]]`` (float[N, 3]) may meet the view frustum: bool[N],
+    False where all 8 corners lie beyond one clip plane (each plane is linear in homogeneous
+    coordinates, so that is exact for a box behind the camera too)."""
     m = np.asarray(proj, np.float64).reshape(4, 4).T @ np.asarray(view, np.float64).reshape(4, 4).T
-    corners = np.array(np.meshgrid(*zip(lo, hi, strict=True), indexing="ij")).reshape(3, -1)
-    clip = m @ np.vstack([corners, np.ones((1, 8))])
-    x, y, z, w = clip
-    return not any(np.all(p < 0) for p in (w - x, w + x, w - y, w + y, w - z, w + z))
+    pick = np.array(np.meshgrid([0, 1], [0, 1], [0, 1], indexing="ij")).reshape(3, -1).T  # [8, 3]
+    corners = np.where(pick[None], hi[:, None], lo[:, None])  # [N, 8, 3]
+    x, y, z, w = np.moveaxis(corners @ m[:, :3].T + m[:, 3], -1, 0)  # each [N, 8]
+    outside = [np.all(p < 0, axis=1) for p in (w - x, w + x, w - y, w + y, w - z, w + z)]
+    return ~np.any(outside, axis=0)
 
 
 class _BulletEnv(gym.Env):
@@ -170,6 +171,13 @@ class _BulletEnv(gym.Env):
     def render(self):
         return self._obs.copy()
 
+    def _layer_key(self, target):
+        """The scenery layer's cache key: the camera target (the eye follows from it)."""
+        return tuple(target)
+
+    def _moving_in_view(self, view) -> bool:
+        return True
+
     def close(self):
         for c in self._clients:
             pb.disconnect(c)
@@ -191,12 +199,6 @@ class LocalizationEnv(_BulletEnv):
             # are drawn once; only the cube is drawn every step.
             _load_scenery(self._static)
             self._moving_cube = _load_cube(self._moving)
-
-    def _layer_key(self, target):
-        return tuple(target)
-
-    def _moving_in_view(self, view) -> bool:
-        return True
 
     def _observe(self):
         tz = SCENE["table_z"]
@@ -297,18 +299,13 @@ class ReachingEnv(_BulletEnv):
             self._rgba = {v[1]: v[7] for v in visuals}  # link -> its material colour
             self._shown: dict = {}
 
-    def _layer_key(self, target):
-        return tuple(target)
-
     def _moving_in_view(self, view) -> bool:
         """Poses the render client's arm from the physics client, each link shown only if its
         box meets the view (a link with alpha 0 costs TinyRenderer nothing); False if none."""
         c, m = self._client, self._moving
-        shown = [
-            _in_view(np.subtract(lo, _CULL_MARGIN), np.add(hi, _CULL_MARGIN), view, self._proj)
-            for lo, hi in (pb.getAABB(self._kuka, link, physicsClientId=c) for link in self._links)
-        ]
-        for link, show in zip(self._links, shown, strict=True):
+        boxes = np.array([pb.getAABB(self._kuka, link, physicsClientId=c) for link in self._links])
+        shown = _in_view(boxes[:, 0] - _CULL_MARGIN, boxes[:, 1] + _CULL_MARGIN, view, self._proj)
+        for link, show in zip(self._links, shown.tolist(), strict=True):
             if show != self._shown.get(link) and link in self._rgba:
                 rgba = self._rgba[link] if show else (*self._rgba[link][:3], 0.0)
                 pb.changeVisualShape(self._arm, link, rgbaColor=rgba, physicsClientId=m)
