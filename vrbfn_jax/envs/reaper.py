@@ -11,6 +11,7 @@ an engine closed normally, whose PID the system gave to another process since, i
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import os
 import subprocess
@@ -67,7 +68,18 @@ def _pipe() -> subprocess.Popen:
             text=True,
         )
         _watchdog = (os.getpid(), proc)
+        atexit.register(_release, proc)
     return _watchdog[1]
+
+
+def _release(proc: subprocess.Popen) -> None:
+    """At a normal exit: close the pipe (the watchdog then kills what is left) and reap it."""
+    if proc.stdin is not None:
+        proc.stdin.close()
+    try:
+        proc.wait(timeout=5)
+    except subprocess.TimeoutExpired:
+        pass
 
 
 @contextlib.contextmanager
