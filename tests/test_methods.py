@@ -20,8 +20,11 @@ from vrbfn_jax import train as T
 from vrbfn_jax.networks import ActionSpec, param_count
 
 HGS = ActionSpec("discrete", 4)
-# A tiny pretraining: 96 frames, 2 epochs of 5 steps.
-TINY_AUTO = ["--auto.frames", "96", "--auto.epochs", "2", "--auto.batch-size", "16"]
+# A tiny pretraining: 96 frames, 2 epochs of 5 steps, no early stop.
+TINY_AUTO = [
+    *("--auto.frames", "96", "--auto.epochs", "2", "--auto.batch-size", "16"),
+    *("--auto.plateau", "0"),
+]
 
 
 def _frames(n, seed=0, size=64):
@@ -372,6 +375,38 @@ def test_pretraining_resumes_after_an_interrupted_epoch(tmp_path, monkeypatch):
     fresh = _cfg(tmp_path / "fresh", "auto", *TINY_AUTO)
     pretrain.ensure(fresh, log=_quiet, progress=False)
     chex.assert_trees_all_equal(pretrain.load(cfg), pretrain.load(fresh))
+
+
+def test_pretraining_stops_at_the_heldout_plateau():
+    h = [1.0, 0.5, 0.3, 0.29, 0.2]  # pass 3 gains 3.3 %
+    assert pretrain.stop_epoch(h, 10, 0.05) == 3
+    assert pretrain.stop_epoch(h, 10, 0.02) is None  # not yet: train on
+    assert pretrain.stop_epoch(h, 4, 0.02) == 4  # the most epochs
+    assert pretrain.stop_epoch(h, 2, 0.05) == 2  # the cap comes first
+    assert pretrain.stop_epoch(h, 10, 0.0) is None  # plateau 0: epochs only
+    assert pretrain.stop_epoch([1.0, 1.2], 10, 0.05) == 1  # a pass that made it worse
+    assert pretrain.stop_epoch([1.0], 3, 0.05) is None
+
+
+def test_pretraining_length_reuses_the_cache_shorter_or_longer(tmp_path):
+    two = _cfg(tmp_path / "a", "auto", *TINY_AUTO)
+    three = dataclasses.replace(two, auto=dataclasses.replace(two.auto, epochs=3))
+    pretrain.ensure(two, log=_quiet, progress=False)
+    p2 = pretrain.load(two)
+    logs = []
+    pretrain.ensure(three, log=logs.append, progress=False)  # not refused: trains one more
+    assert any("resuming pretraining after epoch 2" in m for m in logs)
+    assert sum("auto: epoch" in m for m in logs) == 1
+    again = []
+    pretrain.ensure(two, log=again.append, progress=False)  # a longer cache serves epoch 2
+    assert not any("auto: epoch" in m or "gathering" in m for m in again)
+    assert json.loads((pretrain.cache_path(two) / "losses.json").read_text())["used"] == 2
+    chex.assert_trees_all_equal(pretrain.load(two), p2)
+    straight = dataclasses.replace(three, runs=str(tmp_path / "b"))
+    pretrain.ensure(straight, log=_quiet, progress=False)
+    chex.assert_trees_all_equal(pretrain.load(three), pretrain.load(straight))
+    with pytest.raises(AssertionError):  # the two passes differ: the check can fail
+        chex.assert_trees_all_equal(pretrain.load(three), p2)
 
 
 def test_help_lists_the_methods(tmp_path):

@@ -246,6 +246,7 @@ def test_simulator_killed_mid_run_is_restarted_and_logged(tmp_path, monkeypatch)
         (["--steps", "0"], "STEPS must be > 0"),
         (["--seed=-1"], "SEED must be >= 0, got -1"),
         (["--eval-policy", "max"], "valid: greedy, sample"),
+        (["--method", "auto", "--auto.plateau", "1"], "auto.plateau must be in [0, 1), got 1.0"),
     ],
 )
 def test_bad_arguments_exit_2_with_one_line(args, match, capsys):

@@ -59,9 +59,13 @@ class AutoConfig:
     """Frames gathered with uniform random actions (paper: 200k)."""
     max_skip: int = 10
     """Each frame follows a random action repeated 1..max_skip env steps (paper: 1 to 10)."""
-    epochs: int = 3
-    """Passes over the frames. The paper's 100k passes cannot run here; 3 passes (about 2,300
-    Adam steps) take the held-out loss to its plateau (see the saved loss curve)."""
+    epochs: int = 12
+    """Most passes over the frames. The paper's 100k passes cannot run here (one pass takes
+    about 4 minutes on 2 cores); pretraining stops earlier at the held-out plateau."""
+    plateau: float = 0.05
+    """Pretraining stops after the first pass that lowers the held-out MSE by less than this
+    share of the one before; 0 always runs ``epochs``. ``epochs`` and ``plateau`` say how long,
+    not what: the cache keeps every pass, so changing them reuses it (or trains on)."""
     batch_size: int = 256
     """Minibatch (paper: 256)."""
     lr: float = 1e-4
@@ -188,6 +192,8 @@ def validate(cfg: TrainConfig) -> TrainConfig:
             raise ConfigError(
                 "auto: frames >= 2, epochs, batch_size, max_skip and latent >= 1 required"
             )
+        if not 0.0 <= a.plateau < 1.0:
+            raise ConfigError(f"auto.plateau must be in [0, 1), got {a.plateau}")
         if not 0 < a.heldout < 1 or a.lr <= 0:
             raise ConfigError(f"auto: heldout in (0, 1) and lr > 0 required, got {a}")
     if cfg.method == "resnet":

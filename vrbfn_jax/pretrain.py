@@ -7,8 +7,12 @@ params that ``methods.auto`` loads as its frozen extractor.
 The cache, ``<runs>/<env>/auto/pretrained/seed<k>/``, holds ``config.json`` (what the cache was
 made with: a different config is refused, as a run directory's), ``frames.npy`` (the data set,
 kept so an interrupted pretraining resumes without gathering again), Orbax ``checkpoints/`` (one
-per epoch: pretraining resumes from the last), ``losses.json``, ``loss.png`` (train and held-out
+per epoch, all kept: pretraining resumes from the last, and a config that stops sooner loads its
+own), ``losses.json`` (the loss history and the epoch used), ``loss.png`` (train and held-out
 reconstruction MSE) and ``reconstructions.png`` (the paper's Figure 11).
+
+How long: passes until the held-out MSE gains less than ``auto.plateau`` in one, at most
+``auto.epochs`` (:func:`stop_epoch`).
 
 Randomness: frames from env seeds ``SeedSequence([k, 2])`` and actions and skips from
 ``default_rng([k, 2, 1])`` (training uses branch 0, evaluation 1); the autoencoder's init and
@@ -49,9 +53,26 @@ def gather_kwargs(cfg: C.TrainConfig) -> dict:
     return kwargs
 
 
+# How long pretraining runs, not what it computes: pass e's params are the same whatever these
+# say (minibatch orders are drawn per pass), so they stay out of the cache's identity.
+LENGTH_FIELDS = ("epochs", "plateau")
+
+
 def cache_config(cfg: C.TrainConfig) -> dict:
     """What decides the autoencoder: the env's frames and the pretraining settings."""
-    return {"env": cfg.env, "env_kwargs": gather_kwargs(cfg), "auto": dataclasses.asdict(cfg.auto)}
+    auto = {k: v for k, v in dataclasses.asdict(cfg.auto).items() if k not in LENGTH_FIELDS}
+    return {"env": cfg.env, "env_kwargs": gather_kwargs(cfg), "auto": auto}
+
+
+def stop_epoch(heldout: list[float], epochs: int, plateau: float) -> int | None:
+    """The pass whose params ``auto`` uses, from the held-out MSE before training
+    (``heldout[0]``) and after each pass so far: the first pass that lowered it by less than
+    ``plateau`` of the one before, else pass ``epochs``; None while neither has been reached."""
+    done = len(heldout) - 1
+    for e in range(1, min(done, epochs) + 1):
+        if plateau > 0 and heldout[e] > (1.0 - plateau) * heldout[e - 1]:
+            return e
+    return epochs if done >= epochs else None
 
 
 def _model(cfg: C.TrainConfig) -> cnn.AutoEncoder:
@@ -129,12 +150,28 @@ def _split(frames: np.ndarray, heldout: float, seed: int) -> tuple[np.ndarray, n
     return idx[n_val:], idx[:n_val]
 
 
+def _like(cfg: C.TrainConfig):
+    model = _model(cfg)
+    params = model.init(
+        jax.random.fold_in(jax.random.key(cfg.auto.seed), 0),
+        jnp.zeros((1, cfg.obs_size, cfg.obs_size, 3), jnp.uint8),
+    )
+    return model, params, optax.adam(cfg.auto.lr)
+
+
+def _read_losses(path: Path) -> dict | None:
+    f = path / "losses.json"
+    return json.loads(f.read_text()) if f.exists() else None
+
+
 def ensure(cfg: C.TrainConfig, log=print, progress: bool | None = None) -> Path:
-    """Pre-trains ``cfg``'s autoencoder unless the cache holds it. Returns the cache path."""
+    """Pre-trains ``cfg``'s autoencoder until :func:`stop_epoch` unless the cache holds that
+    pass already (a cache trained further serves it as it is). Returns the cache path."""
     path = cache_path(cfg)
     _refuse_or_reset(path, cfg, log)
     a = cfg.auto
-    if (path / "losses.json").exists():
+    done = _read_losses(path)
+    if done is not None and done.get("used") == stop_epoch(done["heldout"], a.epochs, a.plateau):
         return path
     use_bar = sys.stderr.isatty() if progress is None else progress
     path.mkdir(parents=True, exist_ok=True)
@@ -161,11 +198,9 @@ def ensure(cfg: C.TrainConfig, log=print, progress: bool | None = None) -> Path:
         (path / "frames.tmp.npy").rename(data)  # complete or absent
     train_idx, val_idx = _split(frames, a.heldout, a.seed)
 
-    model = _model(cfg)
-    steps_per_epoch = max(1, len(train_idx) // a.batch_size)
-    tx = optax.adam(a.lr)
+    model, params, tx = _like(cfg)
     key = jax.random.key(a.seed)
-    params = model.init(jax.random.fold_in(key, 0), jnp.zeros((1, *frames.shape[1:]), jnp.uint8))
+    steps_per_epoch = max(1, len(train_idx) // a.batch_size)
     opt_state = tx.init(params)
 
     def loss_fn(p, x):
@@ -188,21 +223,22 @@ def ensure(cfg: C.TrainConfig, log=print, progress: bool | None = None) -> Path:
             / len(val_idx)
         )
 
-    ckpt = rundir.Checkpoints(path)
-    history = {"epoch": [0], "train": [None], "heldout": [heldout_loss(params)]}
-    start = 0
+    ckpt = rundir.Checkpoints(path, keep=None)  # every pass: a shorter config loads its own
     found = ckpt.restore_latest({"params": params, "opt": opt_state}, log=log)
     if found is not None:
         _, tree, meta = found
-        params, opt_state = tree["params"], tree["opt"]
-        start, history = int(meta["epoch"]), meta["history"]
-        log(f"auto: resuming pretraining after epoch {start}")
+        params, opt_state, history = tree["params"], tree["opt"], meta["history"]
+        log(f"auto: resuming pretraining after epoch {history['epoch'][-1]}")
+    else:
+        history = {"epoch": [0], "train": [None], "heldout": [heldout_loss(params)]}
+    start = history["epoch"][-1]
     log(
-        f"auto: {a.epochs} epochs of {steps_per_epoch} steps (batch {a.batch_size}, lr {a.lr}); "
+        f"auto: up to {a.epochs} epochs of {steps_per_epoch} steps (batch {a.batch_size}, "
+        f"lr {a.lr}), stopping at a held-out gain under {a.plateau:.0%}; "
         f"held-out MSE before: {history['heldout'][0]:.5f}"
     )
     bar = None
-    if use_bar:
+    if use_bar and stop_epoch(history["heldout"], a.epochs, a.plateau) is None:
         from tqdm import tqdm
 
         bar = tqdm(
@@ -212,7 +248,8 @@ def ensure(cfg: C.TrainConfig, log=print, progress: bool | None = None) -> Path:
             unit="step",
         )
     try:
-        for epoch in range(start, a.epochs):
+        epoch = start
+        while stop_epoch(history["heldout"], a.epochs, a.plateau) is None:
             order = np.asarray(
                 jax.random.permutation(jax.random.fold_in(key, 1 + epoch), len(train_idx))
             )
@@ -223,48 +260,56 @@ def ensure(cfg: C.TrainConfig, log=print, progress: bool | None = None) -> Path:
                 losses.append(loss)
                 if bar is not None:
                     bar.update(1)
-            history["epoch"].append(epoch + 1)
+            epoch += 1
+            history["epoch"].append(epoch)
             history["train"].append(float(np.mean(jax.device_get(losses))))
             history["heldout"].append(heldout_loss(params))
             log(
-                f"auto: epoch {epoch + 1}/{a.epochs}  train MSE {history['train'][-1]:.5f}  "
+                f"auto: epoch {epoch}/{a.epochs}  train MSE {history['train'][-1]:.5f}  "
                 f"held-out MSE {history['heldout'][-1]:.5f}"
             )
-            ckpt.save(
-                epoch + 1,
-                {"params": params, "opt": opt_state},
-                {"epoch": epoch + 1, "history": history},
-            )
+            ckpt.save(epoch, {"params": params, "opt": opt_state}, {"history": history})
+        used = stop_epoch(history["heldout"], a.epochs, a.plateau)
+        if used != epoch:  # the cache was trained further than this config asks
+            params = ckpt.restore(used, {"params": params, "opt": opt_state})[0]["params"]
     finally:
         if bar is not None:
             bar.close()
         ckpt.close()
-    _plot(path, history, frames[val_idx[:8]], model, params, cfg.env)
+    gain = 1.0 - history["heldout"][used] / history["heldout"][used - 1]
+    why = "the held-out plateau" if used < a.epochs else f"the most epochs, {a.epochs}"
+    log(f"auto: using epoch {used} ({why}; held-out gain of that pass {gain:.1%})")
+    _plot(path, history, used, frames[val_idx[:8]], model, params, cfg.env)
     record = {
         **history,
+        "used": used,
         "wall_s": round(time.perf_counter() - t0, 1),
-        "steps": a.epochs * steps_per_epoch,
+        "steps": used * steps_per_epoch,
     }
     (path / "losses.json").write_text(json.dumps(record, indent=2) + "\n")
-    log(f"auto: pre-trained ({record['wall_s']:.0f} s): {path}")
+    log(f"auto: pre-trained ({record['wall_s']:.0f} s this call): {path}")
     return path
 
 
 def load(cfg: C.TrainConfig) -> dict:
-    """The pre-trained autoencoder's params (:func:`ensure` must have run)."""
+    """The pre-trained autoencoder's params at :func:`stop_epoch` (:func:`ensure` must have run)."""
     path = cache_path(cfg)
-    if not (path / "losses.json").exists():
+    done = _read_losses(path)
+    used = None if done is None else stop_epoch(done["heldout"], cfg.auto.epochs, cfg.auto.plateau)
+    if used is None:
         raise C.ConfigError(f"no pre-trained autoencoder in {path}; run the auto method first")
-    model = _model(cfg)
-    like = model.init(jax.random.key(0), jnp.zeros((1, cfg.obs_size, cfg.obs_size, 3), jnp.uint8))
-    ckpt = rundir.Checkpoints(path)
-    tx = optax.adam(cfg.auto.lr)
-    tree, _ = ckpt.restore(ckpt.latest(), {"params": like, "opt": tx.init(like)})
-    ckpt.close()
+    _, like, tx = _like(cfg)
+    ckpt = rundir.Checkpoints(path, keep=None)
+    try:
+        tree, _ = ckpt.restore(used, {"params": like, "opt": tx.init(like)})
+    finally:
+        ckpt.close()
     return tree["params"]
 
 
-def _plot(path: Path, history: dict, frames: np.ndarray, model, params, env: str) -> None:
+def _plot(
+    path: Path, history: dict, used: int, frames: np.ndarray, model, params, env: str
+) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -273,6 +318,7 @@ def _plot(path: Path, history: dict, frames: np.ndarray, model, params, env: str
     fig, ax = plt.subplots(figsize=(5, 3.4))
     ax.plot(history["epoch"][1:], history["train"][1:], "o-", label="train (epoch mean)")
     ax.plot(history["epoch"], history["heldout"], "s-", label="held-out")
+    ax.axvline(used, color="0.5", ls=":", label=f"used: epoch {used}")
     ax.set_yscale("log")
     ax.set_xlabel("epoch (one pass over the frames)")
     ax.set_ylabel("reconstruction MSE")
@@ -291,7 +337,7 @@ def _plot(path: Path, history: dict, frames: np.ndarray, model, params, env: str
             axes[row, i].imshow(img)
             axes[row, i].axis("off")
     axes[0, 0].set_title("held-out frames", loc="left", fontsize=9)
-    axes[1, 0].set_title("reconstructions", loc="left", fontsize=9)
+    axes[1, 0].set_title(f"reconstructions (epoch {used})", loc="left", fontsize=9)
     fig.tight_layout()
     fig.savefig(path / "reconstructions.png", dpi=110)
     plt.close(fig)

@@ -136,7 +136,7 @@ class Checkpoints:
     """Orbax checkpoints of a pytree (the trainer's ``{"state", "fixed", "key"}``) plus JSON
     counters, by update. A typed PRNG ``key`` entry is stored as its raw data."""
 
-    def __init__(self, path: Path, keep: int = 3):
+    def __init__(self, path: Path, keep: int | None = 3):
         self.dir = (path / "checkpoints").resolve()  # Orbax refuses relative paths
         options = ocp.CheckpointManagerOptions(max_to_keep=keep, enable_async_checkpointing=False)
         self._mgr = ocp.CheckpointManager(self.dir, options=options)
