@@ -12,14 +12,18 @@ STEPS         ?= 1000000
 EVAL_EPISODES ?= 1000
 RUNS          ?= runs
 
-.PHONY: install test exp bench lint format notebooks lock clean
+ENVS          ?= $(ENV)
+METHODS       ?= $(METHOD)
+SEEDS         ?= $(SEED)
+
+.PHONY: install test exp sweep aggregate bench lint format notebooks lock clean
 
 install: $(STAMP)
 
 $(STAMP): pyproject.toml constraints.txt
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -c constraints.txt -e ".[dev]"
+	$(PY) -m pip install -q -c constraints.txt -e ".[dev,sweep]"
 	@touch $@
 
 test: $(STAMP)
@@ -28,6 +32,11 @@ test: $(STAMP)
 exp: $(STAMP)
 	$(PY) -m experiments.train --env $(ENV) --seed $(SEED) --method $(METHOD) \
 	    --steps $(STEPS) --eval-episodes $(EVAL_EPISODES) --runs $(RUNS)
+
+# A grid of runs on Ray (a local cluster, or RAY_ADDRESS's); TRAIN_ARGS go to every cell.
+sweep: $(STAMP)
+	$(PY) -m experiments.sweep --envs $(ENVS) --methods $(METHODS) --seeds $(SEEDS) \
+	    --steps $(STEPS) --eval-episodes $(EVAL_EPISODES) --runs $(RUNS) -- $(TRAIN_ARGS)
 
 bench: $(STAMP)
 	$(PY) -m experiments.bench_extract
@@ -52,7 +61,7 @@ notebooks: $(STAMP)
 lock:
 	rm -rf /tmp/vrbfn_lock && $(PYTHON) -m venv /tmp/vrbfn_lock
 	/tmp/vrbfn_lock/bin/pip install -q --upgrade pip
-	/tmp/vrbfn_lock/bin/pip install -q -e ".[dev]"
+	/tmp/vrbfn_lock/bin/pip install -q -e ".[dev,sweep]"
 	/tmp/vrbfn_lock/bin/pip freeze --exclude-editable | grep -v '^-e' \
 	    | sed -E 's|^torch @ .*/torch-([^-]+)-.*|torch==\1|; s|%2B|+|' > constraints.txt
 	rm -rf /tmp/vrbfn_lock

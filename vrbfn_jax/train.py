@@ -251,27 +251,40 @@ def _finish(path: Path, ev: dict | None, log) -> Outcome:
     return Outcome("finished", path, ev)
 
 
+def _refuse_other_config(cfg: C.TrainConfig, path: Path) -> list[str]:
+    """The fields where ``path``'s saved run differs from ``cfg`` (none: no run there, or the
+    same). A difference without ``--overwrite`` is refused in one line."""
+    saved = rundir.read_config(path)
+    diffs = [] if saved is None else C.differences(saved, C.to_dict(cfg))
+    if diffs and not cfg.overwrite:
+        raise C.ConfigError(
+            f"{path} holds a run with a different config ({'; '.join(diffs)}); "
+            "pass --overwrite to replace it, or choose another --runs or --seed"
+        )
+    return diffs
+
+
+def finished(cfg: C.TrainConfig) -> dict | None:
+    """``cfg``'s eval.json if its run directory holds this config trained and evaluated, else
+    None (nothing there yet, or a run to resume). A different config raises ConfigError."""
+    path = rundir.run_path(cfg)
+    if _refuse_other_config(cfg, path) or not (path / "eval.json").exists():
+        return None
+    return json.loads((path / "eval.json").read_text())
+
+
 def train(cfg: C.TrainConfig, log=print, progress: bool | None = None) -> Outcome:
     """Trains, resumes or reports the run directory of ``cfg``. See the module docstring."""
     cfg = C.validate(cfg)
     path = rundir.run_path(cfg)
-    saved = rundir.read_config(path)
-    if saved is not None:
-        diffs = C.differences(saved, C.to_dict(cfg))
-        if diffs and not cfg.overwrite:
-            raise C.ConfigError(
-                f"{path} holds a run with a different config ({'; '.join(diffs)}); "
-                "pass --overwrite to replace it, or choose another --runs or --seed"
-            )
-        if diffs:
-            log(f"--overwrite: removing {path}")
-            shutil.rmtree(path)
-        elif (path / "eval.json").exists():
-            ev = json.loads((path / "eval.json").read_text())
-            log(f"{path} is already trained and evaluated; not retraining.")
-            if ev.get("episodes"):
-                log(f"eval: {_format_eval(ev)}")
-            return Outcome("already_done", path, ev)
+    if _refuse_other_config(cfg, path):
+        log(f"--overwrite: removing {path}")
+        shutil.rmtree(path)
+    elif (ev := finished(cfg)) is not None:
+        log(f"{path} is already trained and evaluated; not retraining.")
+        if ev.get("episodes"):
+            log(f"eval: {_format_eval(ev)}")
+        return Outcome("already_done", path, ev)
 
     env_kwargs = C.env_kwargs(cfg)
     probe = VectorEnv(cfg.env, 1, 0, seed=0, env_kwargs=env_kwargs)
@@ -330,6 +343,38 @@ def train(cfg: C.TrainConfig, log=print, progress: bool | None = None) -> Outcom
         ev = run_eval(cfg, agent, state, resume.fixed, resume.key)
         log(f"eval: {_format_eval(ev)}")
     return _finish(path, ev, log)
+
+
+def reevaluate(cfg: C.TrainConfig, log=print) -> tuple[Path, dict]:
+    """Test episodes of a fully trained run with ``cfg.eval_policy`` and ``cfg.eval_episodes``,
+    from its last checkpoint, written to ``eval_<policy>.json`` beside its ``eval.json``."""
+    cfg = C.validate(cfg)
+    path = rundir.run_path(cfg)
+    if rundir.read_config(path) is None:
+        raise C.ConfigError(f"no run in {path}; train it first with experiments.train")
+    diffs = C.differences(rundir.read_config(path), C.to_dict(cfg))
+    if diffs:
+        raise C.ConfigError(f"{path} holds a different config ({'; '.join(diffs)})")
+    if cfg.method == "random":
+        raise C.ConfigError("METHOD=random has nothing to re-evaluate")
+    probe = VectorEnv(cfg.env, 1, 0, env_kwargs=C.env_kwargs(cfg))
+    agent = build_agent(cfg, probe.single_observation_space.shape, probe.single_action_space)
+    probe.close()
+    ckpt = rundir.Checkpoints(path)
+    try:
+        latest = ckpt.latest()
+        if latest != C.num_updates(cfg):
+            raise C.ConfigError(f"{path} is not fully trained (last checkpoint: {latest})")
+        like = {"state": agent.state, "fixed": agent.fixed, "key": agent.key}
+        tree, _ = ckpt.restore(latest, like)
+    finally:
+        ckpt.close()
+    log(f"evaluating {path}: {cfg.eval_episodes} episodes, {cfg.eval_policy} policy ...")
+    ev = run_eval(cfg, agent, tree["state"], tree["fixed"], tree["key"])
+    out = path / f"eval_{cfg.eval_policy}.json"
+    out.write_text(json.dumps(ev, indent=2) + "\n")
+    log(f"eval: {_format_eval(ev)}\nwrote {out}")
+    return out, ev
 
 
 class Resume(NamedTuple):

@@ -1,0 +1,372 @@
+"""``make sweep``: every (env, method, seed) cell as a Ray task, each an ordinary run directory.
+
+    make sweep ENVS="dtc hgs mwh" METHODS=vrbfn SEEDS="0 1 2 3 4"
+    python -m experiments.sweep --envs hgs --methods vrbfn cnn --seeds 0 1 [-- --ppo.lr 1e-4]
+
+Flags after ``--`` go to every cell's ``experiments.train``. A cell is trained by the same
+``train()`` as ``make exp`` into ``<runs>/<env>/<method>/seed<k>/``, so a cell and a hand-started
+run are interchangeable; then, unless ``--no-sampled``, it is evaluated again with sampled
+actions (``eval_sample.json``). Re-running a sweep resumes it: finished cells are skipped before
+any task starts, broken ones resume from their checkpoints.
+
+Ray decides how many cells run at once from ``--cpus-per-cell``. With no ``--address`` (nor
+``RAY_ADDRESS``) a local Ray cluster is started on this machine; otherwise the sweep joins that
+cluster, whose nodes must see the same checkout and ``--runs`` folder. A cell whose worker dies
+is retried by Ray (``--retries``) and resumes from its checkpoint. Each cell logs to
+``train.log`` in its run directory.
+
+Exit status: 0 every cell finished, 1 some cell failed (the others ran), 2 bad arguments,
+130 interrupted (running cells checkpointed; run the same command again to resume).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import socket
+import sys
+import time
+import uuid
+import warnings
+from pathlib import Path
+from typing import NamedTuple
+
+from experiments.train import parse
+from vrbfn_jax import config as C
+from vrbfn_jax import rundir
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepConfig:
+    """A grid of runs; everything else is ``experiments.train``'s, after ``--``."""
+
+    envs: tuple[str, ...] = ("hgs",)
+    """Tasks: dtc, hgs, mwh, loc, reach."""
+    methods: tuple[str, ...] = ("vrbfn",)
+    """Methods, as ``make exp``'s METHOD."""
+    seeds: tuple[int, ...] = (0,)
+    """Seeds (the paper's protocol: 0 1 2 3 4)."""
+    steps: int = 1_000_000
+    """Env steps per cell (the paper's budget: one million)."""
+    eval_episodes: int = 1000
+    """Test episodes per cell and policy (paper: 1000)."""
+    sampled: bool = True
+    """Also evaluate each cell with sampled actions (``eval_sample.json``) beside the greedy one."""
+    runs: str = "runs"
+    """Root folder of the run directories (shared by every node of a cluster)."""
+    cpus_per_cell: float = 2.0
+    """CPUs each cell asks Ray for: a node of N CPUs runs N / this cells at once."""
+    retries: int = 3
+    """Times Ray retries a cell whose worker died (a crash, the OOM killer, a lost node)."""
+    address: str | None = None
+    """A Ray cluster to join (``ray start --head`` prints it); None: ``RAY_ADDRESS``, else a new
+    local cluster on this machine."""
+
+
+class Cell(NamedTuple):
+    env: str
+    method: str
+    seed: int
+
+    def __str__(self) -> str:
+        return f"{self.env}/{self.method}/seed{self.seed}"
+
+
+class CellResult(NamedTuple):
+    """What a cell reports: ``status`` is train()'s ("finished", "already_done",
+    "interrupted", "nonfinite"), or "failed" with ``error`` (one line)."""
+
+    cell: Cell
+    status: str
+    path: str
+    eval: dict | None = None
+    eval_sample: dict | None = None
+    wall_s: float = 0.0
+    host: str = ""
+    error: str = ""
+    attempts: int | None = None
+
+
+def cell_argv(sweep: SweepConfig, cell: Cell, train_args: list[str]) -> list[str]:
+    """The ``experiments.train`` arguments of one cell."""
+    return [
+        *("--env", cell.env, "--method", cell.method, "--seed", str(cell.seed)),
+        *("--steps", str(sweep.steps), "--eval-episodes", str(sweep.eval_episodes)),
+        *("--runs", str(Path(sweep.runs).resolve()), *train_args),
+    ]
+
+
+def plan(sweep: SweepConfig, train_args: list[str]) -> list[tuple[Cell, C.TrainConfig]]:
+    """Every cell's validated config, before anything starts: a bad value anywhere is one
+    ConfigError that names the cell."""
+    if not (sweep.envs and sweep.methods and sweep.seeds):
+        raise C.ConfigError("a sweep needs at least one env, one method and one seed")
+    if sweep.cpus_per_cell <= 0 or sweep.retries < 0:
+        raise C.ConfigError("cpus_per_cell must be > 0 and retries >= 0")
+    out = []
+    for env in sweep.envs:
+        for method in sweep.methods:
+            for seed in dict.fromkeys(sweep.seeds):
+                cell = Cell(env, method, seed)
+                try:
+                    out.append((cell, parse(cell_argv(sweep, cell, train_args))))
+                except C.ConfigError as err:
+                    raise C.ConfigError(f"cell {cell}: {err}") from None
+    return out
+
+
+def _wants_sampled(sweep: SweepConfig, cfg: C.TrainConfig) -> bool:
+    return sweep.sampled and cfg.method != "random" and cfg.eval_episodes > 0
+
+
+def done_before(sweep: SweepConfig, cfg: C.TrainConfig) -> tuple[dict, dict | None] | None:
+    """(greedy eval, sampled eval) of a cell that has nothing left to do, else None."""
+    from vrbfn_jax import train as T
+
+    ev = T.finished(cfg)
+    if ev is None:
+        return None
+    sample = rundir.run_path(cfg) / "eval_sample.json"
+    if not _wants_sampled(sweep, cfg):
+        return ev, None
+    return (ev, json.loads(sample.read_text())) if sample.exists() else None
+
+
+def run_cell(sweep: SweepConfig, cell: Cell, cfg: C.TrainConfig) -> CellResult:
+    """One cell, in a Ray worker: train (or resume), then the sampled evaluation."""
+    from vrbfn_jax import train as T
+
+    t0 = time.perf_counter()
+    path = rundir.run_path(cfg)
+
+    def log(msg: str) -> None:
+        path.mkdir(parents=True, exist_ok=True)  # --overwrite may have just removed it
+        with open(path / "train.log", "a") as f:
+            print(msg, file=f)
+
+    host = socket.gethostname()
+    log(f"--- sweep cell {cell} on {host}, pid {os.getpid()}, {time.strftime('%F %T')}")
+    out = T.train(cfg, log=log, progress=False)
+    ev_s = None
+    if out.status in ("finished", "already_done") and _wants_sampled(sweep, cfg):
+        f = path / "eval_sample.json"
+        if f.exists():
+            ev_s = json.loads(f.read_text())
+        else:
+            ev_s = T.reevaluate(dataclasses.replace(cfg, eval_policy="sample"), log=log)[1]
+    wall = time.perf_counter() - t0
+    return CellResult(cell, out.status, str(path), out.eval, ev_s, wall, host)
+
+
+def score(ev: dict | None) -> str:
+    """A test summary in a few characters: the native return (and success rate)."""
+    if not ev or not ev.get("episodes"):
+        return "-"
+    n = ev["native_return"]
+    text = f"{n['mean']:.3g} +- {n['std']:.3g}"
+    if "success_rate" in ev:
+        text += f" ({ev['success_rate']:.0%} successes)"
+    return text
+
+
+def _minutes(s: float) -> str:
+    return f"{int(s // 60)} min {int(s % 60):02d} s"
+
+
+def _line(r: CellResult) -> str:
+    if r.status == "failed":
+        return f"{r.cell}: FAILED: {r.error}"
+    if r.status in ("finished", "already_done"):
+        where = f" on {r.host}" if r.host else ""
+        sampled = f", sampled {score(r.eval_sample)}" if r.eval_sample else ""
+        return (
+            f"{r.cell}: {r.status.replace('_', ' ')}: greedy {score(r.eval)}{sampled}"
+            f" ({_minutes(r.wall_s)}{where})"
+        )
+    return f"{r.cell}: {r.status} ({_minutes(r.wall_s)}): {r.path}"
+
+
+def _error_line(err: BaseException) -> str:
+    cause = getattr(err, "cause", None) or err
+    text = str(cause).strip().splitlines()
+    return f"{type(cause).__name__}: {text[-1] if text else ''}"[:300]
+
+
+def _attempts(names: dict[str, Cell]) -> dict[Cell, int]:
+    """How many times Ray started each cell's task (from its state API; {} if unreachable)."""
+    try:
+        from ray.util.state import list_tasks
+
+        seen: dict[Cell, int] = {}
+        for name, cell in names.items():
+            tasks = list_tasks(filters=[("name", "=", name)], raise_on_missing_output=False)
+            seen[cell] = max((t.attempt_number for t in tasks), default=0) + 1
+        return seen
+    except Exception:  # noqa: BLE001 - a report, never a reason to fail the sweep
+        return {}
+
+
+def summary(results: list[CellResult], wall_s: float) -> str:
+    rows = ["| cell | status | greedy | sampled | wall | attempts | run directory |"]
+    rows.append("|---|---|---|---|---|---|---|")
+    for r in results:
+        status = r.status if r.status != "failed" else f"failed: {r.error}"
+        rows.append(
+            f"| {r.cell} | {status} | {score(r.eval)} | {score(r.eval_sample)} | "
+            f"{_minutes(r.wall_s)} | {r.attempts if r.attempts else '-'} | {r.path} |"
+        )
+    ok = sum(r.status in ("finished", "already_done") for r in results)
+    rows.append(f"\n{ok}/{len(results)} cells done in {_minutes(wall_s)}.")
+    return "\n".join(rows)
+
+
+def sweep(sweep_cfg: SweepConfig, train_args: list[str], log=print) -> list[CellResult]:
+    """Runs the grid on Ray and returns one result per cell, in the grid's order."""
+    import ray
+    from tqdm import tqdm
+
+    cells = plan(sweep_cfg, train_args)
+    results: dict[Cell, CellResult] = {}
+    todo = []
+    for cell, cfg in cells:
+        try:
+            before = done_before(sweep_cfg, cfg)
+        except C.ConfigError as err:
+            results[cell] = CellResult(cell, "failed", str(rundir.run_path(cfg)), error=str(err))
+            continue
+        if before is not None:
+            results[cell] = CellResult(cell, "already_done", str(rundir.run_path(cfg)), *before)
+        else:
+            todo.append((cell, cfg))
+    for r in results.values():
+        log(_line(r))
+
+    t0 = time.perf_counter()
+    names: dict[str, Cell] = {}
+    if todo:
+        if not ray.is_initialized():
+            address = sweep_cfg.address or os.environ.get("RAY_ADDRESS") or None
+            local = {} if address else {"object_store_memory": 2**28}  # results are small
+            # Workers import experiments.* from this checkout (it is not an installed package):
+            # on a cluster, every node must hold the checkout at this same path.
+            root = str(Path(__file__).resolve().parents[1])
+            env = {"env_vars": {"PYTHONPATH": root}}
+            with warnings.catch_warnings():
+                # JAX warns at any fork; Ray's fork is followed by exec (its own processes).
+                warnings.filterwarnings("ignore", "os.fork", RuntimeWarning)
+                ray.init(address=address, log_to_driver=True, runtime_env=env, **local)
+        task = ray.remote(run_cell)
+        sweep_id = uuid.uuid4().hex[:8]
+        pending = {}
+        for cell, cfg in todo:
+            name = f"sweep-{sweep_id} {cell}"
+            names[name] = cell
+            ref = task.options(
+                name=name,
+                num_cpus=sweep_cfg.cpus_per_cell,
+                max_retries=sweep_cfg.retries,
+                retry_exceptions=False,
+            ).remote(sweep_cfg, cell, cfg)
+            pending[ref] = (cell, cfg)
+        log(
+            f"sweep {sweep_id}: {len(todo)} cells to run ({len(cells) - len(todo)} done or "
+            f"failed before), {sweep_cfg.cpus_per_cell:g} CPUs each, on Ray "
+            f"({ray.cluster_resources().get('CPU', 0):g} CPUs)"
+        )
+        bar = tqdm(total=len(todo), desc="sweep", unit="cell", disable=not sys.stderr.isatty())
+        try:
+            _collect(pending, results, bar, log)
+        except KeyboardInterrupt:
+            log(
+                f"interrupted: asking the {len(pending)} unfinished cells to checkpoint and stop "
+                "(Ctrl-C again to stop at once)"
+            )
+            for ref in pending:
+                ray.cancel(ref)
+            try:
+                _collect(pending, results, bar, log)
+            except KeyboardInterrupt:
+                for ref in pending:
+                    ray.cancel(ref, force=True)
+                for cell, cfg in pending.values():
+                    results[cell] = CellResult(cell, "interrupted", str(rundir.run_path(cfg)))
+        finally:
+            bar.close()
+    attempts = _attempts(names)
+    ordered = [results[cell]._replace(attempts=attempts.get(cell)) for cell, _ in cells]
+    retried = sum(max(0, (a or 1) - 1) for a in attempts.values())
+    log(summary(ordered, time.perf_counter() - t0))
+    if names:
+        log(
+            f"Ray retried {retried} cell attempt(s) after worker deaths."
+            if attempts
+            else "Ray's state API was not reachable: retries not counted."
+        )
+    return ordered
+
+
+def _collect(pending: dict, results: dict, bar, log) -> None:
+    import ray
+    from ray.exceptions import TaskCancelledError
+
+    while pending:
+        ready, _ = ray.wait(list(pending), num_returns=1)
+        for ref in ready:
+            cell, cfg = pending.pop(ref)
+            try:
+                r = ray.get(ref)
+            except TaskCancelledError:
+                r = CellResult(cell, "interrupted", str(rundir.run_path(cfg)))
+            except Exception as err:  # noqa: BLE001 - the cell's own error, reported
+                r = CellResult(cell, "failed", str(rundir.run_path(cfg)), error=_error_line(err))
+            results[cell] = r
+            bar.update(1)
+            (bar.write if not bar.disable else log)(_line(r))
+
+
+def _split_argv(argv: list[str]) -> tuple[list[str], list[str]]:
+    if "--" in argv:
+        i = argv.index("--")
+        return argv[:i], argv[i + 1 :]
+    return argv, []
+
+
+def parse_sweep(argv: list[str]) -> tuple[SweepConfig, list[str]]:
+    import tyro
+
+    from experiments.train import _one_line_tyro_error
+
+    own, train_args = _split_argv(argv)
+    if any(a in ("-h", "--help") for a in own):
+        tyro.cli(SweepConfig, args=own, description=__doc__)
+    import contextlib
+    import io
+
+    err = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(err):
+            cfg = tyro.cli(SweepConfig, args=own)
+    except SystemExit as exc:
+        if exc.code:
+            raise C.ConfigError(_one_line_tyro_error(err.getvalue())) from None
+        raise
+    return cfg, train_args
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    try:
+        cfg, train_args = parse_sweep(argv)
+        plan(cfg, train_args)  # every cell checked before Ray starts
+    except C.ConfigError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    results = sweep(cfg, train_args, log=lambda m: print(m, flush=True))
+    if any(r.status == "interrupted" for r in results):
+        return 130
+    return 0 if all(r.status in ("finished", "already_done") for r in results) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,234 @@
+"""``make sweep`` on a real local Ray cluster, and the tables that aggregate its run directories.
+
+Each sweep here is tiny (cells of 6 updates, 3 test episodes per policy), but the cluster, the
+worker processes, Ray's retries and the Ctrl-C path are the real ones.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import pytest
+
+from experiments import aggregate, tables
+from experiments import sweep as S
+from vrbfn_jax import config as C
+from vrbfn_jax import rundir
+
+ray = pytest.importorskip("ray")  # in the project's dependencies: this never skips under make
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ["--num-envs", "2", "--num-workers", "0", "--rollout-steps", "32", "--checkpoint-every", "2"]
+
+
+def _sweep(tmp_path, seeds, steps=384, **kw) -> S.SweepConfig:
+    return S.SweepConfig(
+        envs=("hgs",),
+        methods=("vrbfn",),
+        seeds=tuple(seeds),
+        steps=steps,
+        eval_episodes=3,
+        runs=str(tmp_path / "runs"),
+        cpus_per_cell=1.0,
+        **kw,
+    )
+
+
+@pytest.fixture
+def fresh_ray():
+    """Each test's sweep starts its own local cluster (its workers inherit this env)."""
+    yield
+    ray.shutdown()
+
+
+def test_a_sweep_runs_reports_a_bad_cell_and_skips_what_is_done(tmp_path, fresh_ray):
+    cfg = _sweep(tmp_path, [0, 1, 2])
+    # Seed 2's directory holds a run of another config: that cell fails, the others run.
+    (_, other), *_ = [(c, t) for c, t in S.plan(cfg, TINY) if c.seed == 2]
+    rundir.write_config(rundir.run_path(other), dataclasses.replace(other, steps=64))
+    logs = []
+    results = S.sweep(cfg, TINY, log=logs.append)
+    status = {r.cell.seed: r.status for r in results}
+    assert status == {0: "finished", 1: "finished", 2: "failed"}
+    assert "different config" in results[2].error and "steps" in results[2].error
+    for r in results[:2]:
+        path = Path(r.path)
+        assert r.eval["episodes"] == 3 and r.eval["policy"] == "greedy"
+        assert r.eval_sample["policy"] == "sample"
+        assert (path / "eval_sample.json").exists() and (path / "curve.png").exists()
+        assert "sweep cell hgs/vrbfn/seed" in (path / "train.log").read_text()
+        assert r.attempts == 1
+    assert any("hgs/vrbfn/seed0: finished: greedy" in m for m in logs)
+    assert any("2/3 cells done" in m for m in logs)
+    assert (tmp_path / "runs/hgs/vrbfn/seed2/config.json").exists()  # nothing was lost
+
+    # The same sweep again: the finished cells are skipped before any task starts.
+    again = []
+    results2 = S.sweep(cfg, TINY, log=again.append)
+    assert [r.status for r in results2] == ["already_done", "already_done", "failed"]
+    assert not any("cells to run" in m for m in again)
+    assert results2[0].eval == results[0].eval
+
+
+def test_a_cell_whose_worker_dies_is_retried_from_its_checkpoint(tmp_path, monkeypatch, fresh_ray):
+    # SIGKILL of the worker after update 2, just after its checkpoint; the retry resumes there.
+    monkeypatch.setenv("VRBFN_FAULT", "kill@2")
+    (r,) = S.sweep(_sweep(tmp_path, [0], sampled=False), TINY, log=lambda m: None)
+    assert r.status == "finished", r
+    assert r.attempts == 2
+    log = (Path(r.path) / "train.log").read_text()
+    assert log.count("--- sweep cell") == 2
+    assert "resuming from the checkpoint at update 2" in log
+    rows = rundir.read_metrics(Path(r.path))
+    assert [int(x["update"]) for x in rows] == [1, 2, 3, 4, 5, 6]
+
+
+def _launch(args, log: Path) -> subprocess.Popen:
+    """The sweep as a terminal's foreground job: its own process group, Ctrl-C not ignored."""
+
+    def child():
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+        os.setpgrp()
+
+    with log.open("w") as out, warnings.catch_warnings():
+        warnings.filterwarnings("ignore", "os.fork", RuntimeWarning)  # fork, then exec
+        return subprocess.Popen(
+            [sys.executable, "-m", "experiments.sweep", *args],
+            cwd=ROOT,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            preexec_fn=child,
+        )
+
+
+def test_ctrl_c_checkpoints_the_running_cells_and_the_same_command_resumes(tmp_path):
+    runs = tmp_path / "runs"
+    fast = ["--num-envs", "2", "--num-workers", "0", "--rollout-steps", "8"]
+    args = [
+        *("--envs", "hgs", "--methods", "vrbfn", "--seeds", "0", "--no-sampled"),
+        *("--steps", "1600", "--eval-episodes", "3", "--runs", str(runs), "--cpus-per-cell", "1"),
+        *("--", *fast, "--checkpoint-every", "40"),
+    ]
+    path = runs / "hgs/vrbfn/seed0"
+    proc = _launch(args, tmp_path / "first.txt")
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None:
+        if (path / "metrics.csv").exists() and len((path / "metrics.csv").read_text().split()) > 3:
+            break
+        time.sleep(0.2)
+    assert proc.poll() is None, (tmp_path / "first.txt").read_text()
+    # Freeze the cell so that it cannot finish before Ctrl-C reaches it, then press Ctrl-C.
+    cell_pid = int(re.search(r"pid (\d+)", (path / "train.log").read_text()).group(1))
+    os.kill(cell_pid, signal.SIGSTOP)
+    os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C in the terminal sends
+    time.sleep(2)
+    os.kill(cell_pid, signal.SIGCONT)
+    assert proc.wait(timeout=180) == 130, (tmp_path / "first.txt").read_text()
+    first = (tmp_path / "first.txt").read_text()
+    assert "interrupted: asking the 1 unfinished cells to checkpoint" in first
+    assert "hgs/vrbfn/seed0: interrupted" in first
+    saved = rundir.Checkpoints(path)
+    at = saved.latest()
+    saved.close()
+    assert at is not None and 2 < at < 100, at
+
+    proc = _launch(args, tmp_path / "second.txt")
+    assert proc.wait(timeout=300) == 0, (tmp_path / "second.txt").read_text()
+    log = (path / "train.log").read_text()
+    assert f"resuming from the checkpoint at update {at}" in log
+    assert (path / "eval.json").exists()
+    assert [int(r["update"]) for r in rundir.read_metrics(path)] == list(range(1, 101))
+
+
+@pytest.mark.parametrize(
+    "args, match",
+    [
+        (["--seeds", "0", "-1"], "cell hgs/vrbfn/seed-1: SEED must be >= 0, got -1"),
+        (["--envs", "hgs", "pong"], "cell pong/vrbfn/seed0: unknown ENV 'pong'"),
+        (["--methods", "cnnx"], "unknown METHOD 'cnnx'; valid: vrbfn, cnn"),
+        (["--cpus-per-cell", "0"], "cpus_per_cell must be > 0"),
+        (["--", "--ppo.lr", "abc"], "--ppo.lr"),
+    ],
+)
+def test_bad_arguments_exit_2_with_one_line_before_anything_starts(
+    args, match, tmp_path, capsys, monkeypatch
+):
+    monkeypatch.chdir(tmp_path)
+    assert S.main(args) == 2
+    err = capsys.readouterr().err
+    assert match in err
+    assert len(err.strip().splitlines()) == 1, err
+    assert not ray.is_initialized() and not (tmp_path / "runs").exists()
+
+
+# -- aggregation -------------------------------------------------------------------------------
+
+
+def _fixture_run(root: Path, env, method, seed, episodes: list[float], sample=None, **cfg_kw):
+    cfg = C.validate(C.TrainConfig(env=env, method=method, seed=seed, runs=str(root), **cfg_kw))
+    path = rundir.run_path(cfg)
+    rundir.write_config(path, cfg)
+
+    def ev(values, policy):
+        n = len(values)
+        mean = sum(values) / n
+        std = math.sqrt(sum((v - mean) ** 2 for v in values) / n)
+        stat = {"mean": mean, "std": std}
+        return {"policy": policy, "episodes": n, "native_return": stat, "return": stat}
+
+    (path / "eval.json").write_text(json.dumps(ev(episodes, "greedy")))
+    if sample:
+        (path / "eval_sample.json").write_text(json.dumps(ev(sample, "sample")))
+    return path
+
+
+def test_aggregate_pools_the_seeds_as_computed_by_hand(tmp_path):
+    root = tmp_path / "results"
+    _fixture_run(root, "hgs", "vrbfn", 0, [1.0, 3.0], sample=[10.0, 10.0])
+    _fixture_run(root, "hgs", "vrbfn", 1, [5.0, 7.0])
+    _fixture_run(root, "dtc", "vrbfn", 0, [2.0, 4.0, 6.0])
+    _fixture_run(root, "hgs", "cnn", 0, [9.0], steps=5000)  # another budget: not pooled
+    abl = _fixture_run(root, "mwh", "vrbfn", 0, [1.0])  # moved under ablations/: not a cell
+    (root / "mwh/vrbfn/ablations").mkdir()
+    abl.rename(root / "mwh/vrbfn/ablations/seed0")
+    # The same cell under a second root: the first root wins.
+    _fixture_run(tmp_path / "runs", "hgs", "vrbfn", 0, [100.0, 100.0])
+
+    runs = tables.find_runs([root, tmp_path / "runs"])
+    assert [(r.env, r.method, r.seed) for r in runs] == [
+        ("dtc", "vrbfn", 0),
+        ("hgs", "cnn", 0),
+        ("hgs", "vrbfn", 0),
+        ("hgs", "vrbfn", 1),
+    ]
+    t1 = tables.table1(runs)
+    hgs = t1.cells["vrbfn"]["hgs"]
+    # Episodes 1, 3, 5, 7: mean 4, population std sqrt(5); seed means 2 and 6: sd 2 sqrt(2).
+    assert hgs["seeds"] == 2 and hgs["episodes"] == 4
+    assert hgs["mean"] == pytest.approx(4.0) and hgs["std"] == pytest.approx(math.sqrt(5))
+    assert hgs["seed_mean_std"] == pytest.approx(2 * math.sqrt(2))
+    assert t1.cells["vrbfn"]["dtc"]["std"] == pytest.approx(math.sqrt(8 / 3))
+    assert t1.cells["cnn"]["hgs"] is None and t1.cells["vrbfn"]["mwh"] is None
+    assert tables.table1(runs, steps=None).cells["cnn"]["hgs"]["mean"] == 9.0
+    sampled = tables.table1(runs, policy="sample").cells["vrbfn"]["hgs"]
+    assert sampled["seeds"] == 1 and sampled["mean"] == 10.0
+
+    out = tmp_path / "tables"
+    argv = ["--roots", str(root), "--out", str(out), "--tables", "table1"]
+    assert aggregate.main(argv) == 0
+    md = (out / "table1.md").read_text()
+    row = "| VRBFN | 4 +- 1.63 (1 seed) | 18.7 +- 3.7 | 4 +- 2.24 (2 seeds; seed means sd 2.83) |"
+    assert row in md
+    assert "| CNN | no run | 10.5 +- 4.8 | no run |" in md
+    js = json.loads((out / "table1.json").read_text())
+    assert js["cells"]["vrbfn"]["hgs"]["seeds"] == 2 and "commit" in js
