@@ -4,6 +4,7 @@ PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
+VIZ    := $(VENV)/.installed-viz
 
 ENV           ?= hgs
 SEED          ?= 0
@@ -16,7 +17,7 @@ ENVS          ?= $(ENV)
 METHODS       ?= $(METHOD)
 SEEDS         ?= $(SEED)
 
-.PHONY: install test exp sweep aggregate bench lint format notebooks lock clean
+.PHONY: install test exp sweep bench tensorboard lab lint format notebooks lock clean
 
 install: $(STAMP)
 
@@ -25,6 +26,17 @@ $(STAMP): pyproject.toml constraints.txt
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -c constraints.txt -e ".[dev,sweep]"
 	@touch $@
+
+# The front ends (TensorBoard, JupyterLab): an extra that only these two targets install.
+$(VIZ): $(STAMP)
+	$(PY) -m pip install -q -c constraints.txt -e ".[dev,sweep,viz]"
+	@touch $@
+
+tensorboard: $(VIZ)
+	$(VENV)/bin/tensorboard --logdir $(RUNS)
+
+lab: $(VIZ)
+	$(VENV)/bin/jupyter lab notebooks/ $(if $(filter 0,$(shell id -u)),--allow-root)
 
 test: $(STAMP)
 	$(PY) -m pytest -q
@@ -61,7 +73,7 @@ notebooks: $(STAMP)
 lock:
 	rm -rf /tmp/vrbfn_lock && $(PYTHON) -m venv /tmp/vrbfn_lock
 	/tmp/vrbfn_lock/bin/pip install -q --upgrade pip
-	/tmp/vrbfn_lock/bin/pip install -q -e ".[dev,sweep]"
+	/tmp/vrbfn_lock/bin/pip install -q -e ".[dev,sweep,viz]"
 	/tmp/vrbfn_lock/bin/pip freeze --exclude-editable | grep -v '^-e' \
 	    | sed -E 's|^torch @ .*/torch-([^-]+)-.*|torch==\1|; s|%2B|+|' > constraints.txt
 	rm -rf /tmp/vrbfn_lock
