@@ -5,6 +5,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 VIZ    := $(VENV)/.installed-viz
+PEERS  := $(VENV)/.installed-peers
 
 ENV           ?= hgs
 SEED          ?= 0
@@ -17,7 +18,7 @@ ENVS          ?= $(ENV)
 METHODS       ?= $(METHOD)
 SEEDS         ?= $(SEED)
 
-.PHONY: install test exp sweep bench tensorboard lab lint format notebooks lock clean
+.PHONY: install test exp sweep bench bench-peers tensorboard lab lint format notebooks lock clean
 
 install: $(STAMP)
 
@@ -26,6 +27,14 @@ $(STAMP): pyproject.toml constraints.txt
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -c constraints.txt -e ".[dev,sweep]"
 	@touch $@
+
+# Our whole command against Stable-Baselines3's PPO (an extra that only this target installs).
+$(PEERS): $(STAMP)
+	$(PY) -m pip install -q -c constraints.txt -e ".[dev,sweep,peers]"
+	@touch $@
+
+bench-peers: $(PEERS)
+	$(PY) -m experiments.bench_peers
 
 # The front ends (TensorBoard, JupyterLab): an extra that only these two targets install.
 $(VIZ): $(STAMP)
@@ -73,7 +82,7 @@ notebooks: $(STAMP)
 lock:
 	rm -rf /tmp/vrbfn_lock && $(PYTHON) -m venv /tmp/vrbfn_lock
 	/tmp/vrbfn_lock/bin/pip install -q --upgrade pip
-	/tmp/vrbfn_lock/bin/pip install -q -e ".[dev,sweep,viz]"
+	/tmp/vrbfn_lock/bin/pip install -q -e ".[dev,sweep,viz,peers]"
 	/tmp/vrbfn_lock/bin/pip freeze --exclude-editable | grep -v '^-e' \
 	    | sed -E 's|^torch @ .*/torch-([^-]+)-.*|torch==\1|; s|%2B|+|' > constraints.txt
 	rm -rf /tmp/vrbfn_lock
