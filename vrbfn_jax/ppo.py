@@ -214,6 +214,8 @@ class Learner(NamedTuple):
       act: ``(state, obs[B, ...], key) -> (action[B], log_prob f32[B], value f32[B])``, sampled.
       act_greedy: ``(state, obs[B, ...]) -> action[B]``, the most probable action (evaluation).
       value: ``(state, obs[B, ...]) -> f32[B]``.
+      embed: ``(state, obs[B, ...]) -> f32[B, F]``, the heads' input (the trunk's latent, or the
+        features as given).
       update: ``(state, Batch, key) -> (state, metrics)``, jitted as a whole.
       std: ``(update_step) -> f32[]``, the scheduled Gaussian std (continuous actions).
     """
@@ -226,6 +228,7 @@ class Learner(NamedTuple):
     act: Callable
     act_greedy: Callable
     value: Callable
+    embed: Callable
     update: Callable
     std: Callable
 
@@ -318,6 +321,10 @@ def make_learner(
     def value(state: TrainState, obs: jax.Array):
         x, _ = embed(state.trunk_params, obs)
         return net.critic.apply(state.critic_params, x)[..., 0]
+
+    @jax.jit
+    def heads_input(state: TrainState, obs: jax.Array):
+        return embed(state.trunk_params, obs)[0].astype(jnp.float32)
 
     def loss_fn(params, mb, std):
         x, aux_loss = embed(params.get("trunk"), mb["obs"])
@@ -449,4 +456,6 @@ def make_learner(
             )
         return _update(state, batch, key)
 
-    return Learner(cfg, spec, net, num_updates, init, act, act_greedy, value, update, std_fn)
+    return Learner(
+        cfg, spec, net, num_updates, init, act, act_greedy, value, heads_input, update, std_fn
+    )

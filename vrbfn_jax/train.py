@@ -345,9 +345,19 @@ def train(cfg: C.TrainConfig, log=print, progress: bool | None = None) -> Outcom
     return _finish(path, ev, log)
 
 
-def reevaluate(cfg: C.TrainConfig, log=print) -> tuple[Path, dict]:
-    """Test episodes of a fully trained run with ``cfg.eval_policy`` and ``cfg.eval_episodes``,
-    from its last checkpoint, written to ``eval_<policy>.json`` beside its ``eval.json``."""
+class Trained(NamedTuple):
+    """A fully trained run, restored: its agent and the last checkpoint's contents."""
+
+    path: Path
+    agent: Agent
+    state: ppo.TrainState
+    fixed: dict
+    key: jax.Array
+
+
+def load_trained(cfg: C.TrainConfig) -> Trained:
+    """The fully trained run of ``cfg`` from its last checkpoint; a missing, different or
+    unfinished run is a ConfigError."""
     cfg = C.validate(cfg)
     path = rundir.run_path(cfg)
     if rundir.read_config(path) is None:
@@ -356,7 +366,7 @@ def reevaluate(cfg: C.TrainConfig, log=print) -> tuple[Path, dict]:
     if diffs:
         raise C.ConfigError(f"{path} holds a different config ({'; '.join(diffs)})")
     if cfg.method == "random":
-        raise C.ConfigError("METHOD=random has nothing to re-evaluate")
+        raise C.ConfigError("METHOD=random has no trained agent to evaluate or study")
     probe = VectorEnv(cfg.env, 1, 0, env_kwargs=C.env_kwargs(cfg))
     agent = build_agent(cfg, probe.single_observation_space.shape, probe.single_action_space)
     probe.close()
@@ -369,8 +379,16 @@ def reevaluate(cfg: C.TrainConfig, log=print) -> tuple[Path, dict]:
         tree, _ = ckpt.restore(latest, like)
     finally:
         ckpt.close()
+    return Trained(path, agent, tree["state"], tree["fixed"], tree["key"])
+
+
+def reevaluate(cfg: C.TrainConfig, log=print) -> tuple[Path, dict]:
+    """Test episodes of a fully trained run with ``cfg.eval_policy`` and ``cfg.eval_episodes``,
+    from its last checkpoint, written to ``eval_<policy>.json`` beside its ``eval.json``."""
+    run = load_trained(cfg)
+    path = run.path
     log(f"evaluating {path}: {cfg.eval_episodes} episodes, {cfg.eval_policy} policy ...")
-    ev = run_eval(cfg, agent, tree["state"], tree["fixed"], tree["key"])
+    ev = run_eval(cfg, run.agent, run.state, run.fixed, run.key)
     out = path / f"eval_{cfg.eval_policy}.json"
     out.write_text(json.dumps(ev, indent=2) + "\n")
     log(f"eval: {_format_eval(ev)}\nwrote {out}")

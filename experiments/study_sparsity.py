@@ -1,0 +1,193 @@
+"""Sparsity and pruning of a trained run (paper, section 7, Table 5), without retraining it.
+
+    python -m experiments.study_sparsity --env hgs --seed 0 [--method vrbfn] [--eval-episodes 1000]
+
+Takes ``experiments.train``'s flags (they locate the run and must match its config), plus
+``--frames`` and ``--taus`` after ``--``::
+
+    python -m experiments.study_sparsity --env hgs --seed 0 -- --frames 1000 --taus 0.01 0.1 0.2
+
+1. **Frames**: ``--frames`` frames from test-seed episodes (``SeedSequence([seed, 1, 3])``,
+   never a training seed) with uniform random actions; on reach with the trained greedy
+   policy, as the paper (random actions hardly ever show the arm).
+2. **Inactive share**: an input of the heads is inactive at tau when its largest value over
+   those frames is below tau. For the random extractors (vrbfn, cnn_rdm) the share is given for
+   the run's extractor and for the extractors of seeds 0 to 4 (the paper's mean +- std over 5
+   seeds); the trained or pre-trained ones have only the run's.
+3. **Pruning**: the run's agent with the inactive inputs' connections removed (their rows of the
+   actor's and critic's first layers set to zero), tested on ``--eval-episodes`` episodes of
+   the run's eval policy for each tau.
+
+Writes ``study_sparsity.json`` into the run directory (with the command, commit and date).
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from experiments.train import parse
+from vrbfn_jax import config as C
+from vrbfn_jax import evaluate, rundir
+from vrbfn_jax import train as T
+from vrbfn_jax.envs.vector import VectorEnv
+
+TAUS = (0.01, 0.1, 0.2)
+EXTRACTOR_SEEDS = (0, 1, 2, 3, 4)
+RANDOM_EXTRACTORS = ("vrbfn", "cnn_rdm")
+FRAMES_BRANCH = 3  # under the eval branch: SeedSequence([seed, 1, 3])
+
+
+def gather_frames(cfg: C.TrainConfig, run: T.Trained, n: int) -> np.ndarray:
+    """``uint8[n, H, W, C]``: frames of test-seed episodes, random actions (reach: greedy)."""
+    seq = [cfg.seed, evaluate.EVAL_BRANCH, FRAMES_BRANCH]
+    rng = np.random.default_rng(seq)
+    out = []
+    with VectorEnv(
+        cfg.env, cfg.num_envs, C.num_workers(cfg), seed=seq, env_kwargs=C.env_kwargs(cfg)
+    ) as v:
+        obs = v.reset()
+        space = v.single_action_space
+        while sum(len(o) for o in out) < n:
+            out.append(obs)
+            if cfg.env == "reach":
+                actions = np.asarray(run.agent.greedy_step(run.state, run.fixed, jnp.asarray(obs)))
+            elif hasattr(space, "n"):
+                actions = rng.integers(0, space.n, len(obs))
+            else:
+                actions = rng.uniform(space.low, space.high, (len(obs), *space.shape))
+            obs, *_ = v.step(actions)
+    return np.concatenate(out)[:n]
+
+
+def heads_input(run: T.Trained, fixed: dict, frames: np.ndarray, batch: int = 200) -> np.ndarray:
+    """``float32[n, F]``: what the heads read for each frame, with extractor params ``fixed``."""
+    agent = run.agent
+    f = jax.jit(lambda fx, x: agent.learner.embed(run.state, agent.method.features(fx, x)))
+    return np.concatenate(
+        [
+            np.asarray(f(fixed, jnp.asarray(frames[i : i + batch])))
+            for i in range(0, len(frames), batch)
+        ]
+    )
+
+
+def inactive(x: np.ndarray, tau: float) -> np.ndarray:
+    """``bool[F]``: the inputs whose largest value over the frames ``x[n, F]`` is below tau."""
+    return x.max(axis=0) < tau
+
+
+def prune(state, dead: np.ndarray):
+    """``state`` with the rows of the actor's and critic's first layers for ``dead`` inputs
+    set to zero: those inputs no longer reach either head."""
+    keep = jnp.asarray(~dead, jnp.float32)[:, None]
+
+    def cut(params):
+        inner = dict(params["params"])
+        first = dict(inner["Dense_0"])
+        first["kernel"] = first["kernel"] * keep
+        inner["Dense_0"] = first
+        return {**params, "params": inner}
+
+    return state.replace(
+        actor_params=cut(state.actor_params), critic_params=cut(state.critic_params)
+    )
+
+
+def extractor(cfg: C.TrainConfig, run: T.Trained, seed: int, obs_shape) -> dict:
+    """The frozen extractor that ``build_agent`` draws for PPO seed ``seed``."""
+    k_enc = jax.random.split(jax.random.key(seed), 3)[0]
+    return run.agent.method.init(k_enc, obs_shape)
+
+
+def study(cfg: C.TrainConfig, n_frames: int, taus, log=print) -> dict:
+    run = T.load_trained(cfg)
+    t0 = time.perf_counter()
+    log(f"{run.path}: {n_frames} frames ...")
+    frames = gather_frames(cfg, run, n_frames)
+    x = heads_input(run, run.fixed, frames)
+    shares = {"run": [float(inactive(x, t).mean()) for t in taus]}
+    if cfg.method in RANDOM_EXTRACTORS:
+        per_seed = []
+        for s in EXTRACTOR_SEEDS:
+            xs = heads_input(run, extractor(cfg, run, s, frames.shape[1:]), frames)
+            per_seed.append([float(inactive(xs, t).mean()) for t in taus])
+        arr = np.asarray(per_seed)
+        shares |= {
+            "extractor_seeds": list(EXTRACTOR_SEEDS),
+            "per_seed": per_seed,
+            "mean": arr.mean(axis=0).tolist(),
+            "std": arr.std(axis=0).tolist(),
+        }
+    pruned = []
+    for t in taus:
+        dead = inactive(x, t)
+        log(f"tau {t}: {dead.mean():.1%} of {dead.size} inputs inactive; testing the pruned agent")
+        ev = T.run_eval(cfg, run.agent, prune(run.state, dead), run.fixed, run.key)
+        log(f"  {T._format_eval(ev)}")
+        pruned.append({"tau": t, "inactive": int(dead.sum()), "eval": ev})
+    return {
+        "study": "sparsity",
+        "frames": n_frames,
+        "frames_seeds": f"SeedSequence([{cfg.seed}, {evaluate.EVAL_BRANCH}, {FRAMES_BRANCH}])",
+        "frames_policy": "greedy (trained)" if cfg.env == "reach" else "uniform random",
+        "taus": list(taus),
+        "inputs": int(x.shape[1]),
+        "inactive_share": shares,
+        "pruned": pruned,
+        "wall_s": round(time.perf_counter() - t0, 1),
+    }
+
+
+def _split(argv):
+    if "--" not in argv:
+        return argv, []
+    i = argv.index("--")
+    return argv[:i], argv[i + 1 :]
+
+
+def _own_flags(rest: list[str]) -> tuple[int, tuple[float, ...]]:
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="study_sparsity -- ", add_help=False)
+    ap.add_argument("--frames", type=int, default=1000)
+    ap.add_argument("--taus", type=float, nargs="+", default=list(TAUS))
+    try:
+        a = ap.parse_args(rest)
+    except SystemExit:
+        raise C.ConfigError(f"after --: --frames N and --taus T..., got {' '.join(rest)}") from None
+    if a.frames < 1 or any(t < 0 for t in a.taus):
+        raise C.ConfigError(f"--frames must be >= 1 and --taus >= 0, got {a.frames}, {a.taus}")
+    return a.frames, tuple(a.taus)
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    own, rest = _split(argv)
+    try:
+        cfg = parse(own, description=__doc__)
+        n_frames, taus = _own_flags(rest)
+        record = study(cfg, n_frames, taus, log=lambda m: print(m, flush=True))
+    except C.ConfigError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    record = {
+        "command": " ".join(["python -m experiments.study_sparsity", *argv]),
+        "commit": rundir._git_commit(),
+        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        **record,
+    }
+    out = rundir.run_path(cfg) / "study_sparsity.json"
+    out.write_text(json.dumps(record, indent=2) + "\n")
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,65 @@
+"""The studies of a trained run (paper, section 7), at a tiny scale on a tiny trained run."""
+
+from __future__ import annotations
+
+import json
+
+import chex
+import jax
+import numpy as np
+
+from experiments import study_sparsity as SP
+from experiments.train import parse
+from tests.test_train import SMALL, _quiet
+from vrbfn_jax import train as T
+
+
+def test_inactive_is_the_max_below_tau():
+    x = np.array([[0.0, 0.05, 0.3], [0.0, 0.15, 0.1]], np.float32)
+    assert SP.inactive(x, 0.01).tolist() == [True, False, False]
+    assert SP.inactive(x, 0.2).tolist() == [True, True, False]
+    assert not SP.inactive(x, 0.0).any()  # nothing is below 0: tau 0 prunes nothing
+
+
+def test_sparsity_study_on_a_trained_run(tmp_path, capsys):
+    args = [*SMALL, "--runs", str(tmp_path / "runs")]
+    out = T.train(parse(args), log=_quiet, progress=False)
+    assert SP.main([*args, "--", "--frames", "24", "--taus", "0", "0.3"]) == 0
+    rec = json.loads((out.path / "study_sparsity.json").read_text())
+    assert rec["study"] == "sparsity" and rec["inputs"] == 1002 and rec["frames"] == 24
+    shares = rec["inactive_share"]
+    assert shares["run"][0] == 0.0 and 0.0 <= shares["run"][1] <= 1.0
+    assert len(shares["per_seed"]) == 5 and len(shares["mean"]) == 2
+    # The run's extractor is seed 0's: the same share.
+    assert shares["per_seed"][0] == shares["run"]
+    # tau 0 removes nothing: the same test episodes as eval.json, to the last digit.
+    assert rec["pruned"][0]["inactive"] == 0
+    assert rec["pruned"][0]["eval"] | {"wall_s": 0} == out.eval | {"wall_s": 0}
+    assert "commit" in rec and rec["command"].startswith("python -m experiments.study_sparsity")
+
+    # Pruning cuts exactly the dead inputs' rows from both heads.
+    run = T.load_trained(parse(args))
+    dead = np.zeros(1002, bool)
+    dead[::3] = True
+    pruned = SP.prune(run.state, dead)
+    for before, after in (
+        (run.state.actor_params, pruned.actor_params),
+        (run.state.critic_params, pruned.critic_params),
+    ):
+        k0, k1 = before["params"]["Dense_0"]["kernel"], after["params"]["Dense_0"]["kernel"]
+        assert np.all(np.asarray(k1)[dead] == 0)
+        np.testing.assert_array_equal(np.asarray(k1)[~dead], np.asarray(k0)[~dead])
+        chex.assert_trees_all_equal(before["params"]["Dense_1"], after["params"]["Dense_1"])
+    x = jax.random.uniform(jax.random.key(0), (4, 1002))
+    y = x.at[:, dead].set(5.0)  # what the dead inputs carry no longer matters
+    a = run.agent.learner.value
+    chex.assert_trees_all_close(a(pruned, x), a(pruned, y), atol=1e-6)
+    assert not np.allclose(a(run.state, x), a(run.state, y))
+
+
+def test_sparsity_study_bad_flags_exit_2(tmp_path, capsys):
+    args = [*SMALL, "--runs", str(tmp_path / "runs")]
+    assert SP.main([*args, "--", "--frames", "0"]) == 2
+    assert SP.main(args) == 2  # no run there yet
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[0].startswith("error: --frames must be >= 1") and "no run in" in err[1]
