@@ -23,8 +23,6 @@ Writes ``study_sparsity.json`` into the run directory (with the command, commit 
 
 from __future__ import annotations
 
-import datetime
-import json
 import sys
 import time
 
@@ -32,9 +30,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.train import parse
+from experiments import _study as _study_cli
 from vrbfn_jax import config as C
-from vrbfn_jax import evaluate, rundir
+from vrbfn_jax import evaluate
 from vrbfn_jax import train as T
 from vrbfn_jax.envs.vector import VectorEnv
 
@@ -133,7 +131,6 @@ def study(cfg: C.TrainConfig, n_frames: int, taus, log=print) -> dict:
         log(f"  {T._format_eval(ev)}")
         pruned.append({"tau": t, "inactive": int(dead.sum()), "eval": ev})
     return {
-        "study": "sparsity",
         "frames": n_frames,
         "frames_seeds": f"SeedSequence([{cfg.seed}, {evaluate.EVAL_BRANCH}, {FRAMES_BRANCH}])",
         "frames_policy": "greedy (trained)" if cfg.env == "reach" else "uniform random",
@@ -145,48 +142,21 @@ def study(cfg: C.TrainConfig, n_frames: int, taus, log=print) -> dict:
     }
 
 
-def _split(argv):
-    if "--" not in argv:
-        return argv, []
-    i = argv.index("--")
-    return argv[:i], argv[i + 1 :]
-
-
-def _own_flags(rest: list[str]) -> tuple[int, tuple[float, ...]]:
-    import argparse
-
-    ap = argparse.ArgumentParser(prog="study_sparsity -- ", add_help=False)
+def _flags(ap) -> None:
     ap.add_argument("--frames", type=int, default=1000)
     ap.add_argument("--taus", type=float, nargs="+", default=list(TAUS))
-    try:
-        a = ap.parse_args(rest)
-    except SystemExit:
-        raise C.ConfigError(f"after --: --frames N and --taus T..., got {' '.join(rest)}") from None
-    if a.frames < 1 or any(t < 0 for t in a.taus):
-        raise C.ConfigError(f"--frames must be >= 1 and --taus >= 0, got {a.frames}, {a.taus}")
-    return a.frames, tuple(a.taus)
+
+
+def _study(cfg: C.TrainConfig, args, log) -> dict:
+    if args.frames < 1 or any(t < 0 for t in args.taus):
+        raise C.ConfigError(
+            f"--frames must be >= 1 and --taus >= 0, got {args.frames}, {args.taus}"
+        )
+    return study(cfg, args.frames, tuple(args.taus), log)
 
 
 def main(argv=None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    own, rest = _split(argv)
-    try:
-        cfg = parse(own, description=__doc__)
-        n_frames, taus = _own_flags(rest)
-        record = study(cfg, n_frames, taus, log=lambda m: print(m, flush=True))
-    except C.ConfigError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    record = {
-        "command": " ".join(["python -m experiments.study_sparsity", *argv]),
-        "commit": rundir._git_commit(),
-        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-        **record,
-    }
-    out = rundir.run_path(cfg) / "study_sparsity.json"
-    out.write_text(json.dumps(record, indent=2) + "\n")
-    print(f"wrote {out}")
-    return 0
+    return _study_cli.main(argv, "sparsity", __doc__, _flags, _study)
 
 
 if __name__ == "__main__":

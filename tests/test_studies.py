@@ -7,11 +7,20 @@ import json
 import chex
 import jax
 import numpy as np
+import pytest
 
+from experiments import study_noise as SN
 from experiments import study_sparsity as SP
 from experiments.train import parse
 from tests.test_train import SMALL, _quiet
 from vrbfn_jax import train as T
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """A tiny trained and evaluated vrbfn run on hgs, shared by the studies: (args, outcome)."""
+    args = [*SMALL, "--runs", str(tmp_path_factory.mktemp("studies") / "runs")]
+    return args, T.train(parse(args), log=_quiet, progress=False)
 
 
 def test_inactive_is_the_max_below_tau():
@@ -21,9 +30,8 @@ def test_inactive_is_the_max_below_tau():
     assert not SP.inactive(x, 0.0).any()  # nothing is below 0: tau 0 prunes nothing
 
 
-def test_sparsity_study_on_a_trained_run(tmp_path, capsys):
-    args = [*SMALL, "--runs", str(tmp_path / "runs")]
-    out = T.train(parse(args), log=_quiet, progress=False)
+def test_sparsity_study_on_a_trained_run(trained, capsys):
+    args, out = trained
     assert SP.main([*args, "--", "--frames", "24", "--taus", "0", "0.3"]) == 0
     rec = json.loads((out.path / "study_sparsity.json").read_text())
     assert rec["study"] == "sparsity" and rec["inputs"] == 1002 and rec["frames"] == 24
@@ -63,3 +71,28 @@ def test_sparsity_study_bad_flags_exit_2(tmp_path, capsys):
     assert SP.main(args) == 2  # no run there yet
     err = capsys.readouterr().err.strip().splitlines()
     assert err[0].startswith("error: --frames must be >= 1") and "no run in" in err[1]
+
+
+def test_noise_functions():
+    frames = np.full((2, 64, 64, 3), 128, np.uint8)
+    sp = SN.salt_pepper(frames, 0.25, np.random.default_rng(0))
+    hit = np.any(sp != 128, axis=-1)
+    assert 0.22 < hit.mean() < 0.28
+    assert set(np.unique(sp[hit])) <= {0, 255} and np.all(sp[~hit] == 128)
+    g = SN.gaussian(frames, 0.1, np.random.default_rng(0))
+    assert g.dtype == np.uint8 and 20 < np.std(g.astype(float)) < 31  # 0.1 x 255 = 25.5
+    np.testing.assert_array_equal(g, SN.gaussian(frames, 0.1, np.random.default_rng(0)))
+
+
+def test_noise_study_on_a_trained_run(trained):
+    args, out = trained
+    assert SN.main([*args, "--", "--gaussian", "0.5", "--salt-pepper", "0.5"]) == 0
+    rec = json.loads((out.path / "study_noise.json").read_text())
+    assert rec["study"] == "noise" and rec["episodes"] == 3
+    for kind in ("gaussian", "salt_pepper"):
+        levels = [p["level"] for p in rec["curves"][kind]]
+        assert levels == [0.0, 0.5]
+        # Level 0 is the clean test: eval.json's episodes exactly.
+        assert rec["curves"][kind][0]["eval"] | {"wall_s": 0} == out.eval | {"wall_s": 0}
+    assert (out.path / "study_noise.png").read_bytes()[:4] == b"\x89PNG"
+    assert SN.main([*args, "--", "--salt-pepper", "2"]) == 2

@@ -221,15 +221,19 @@ def _test_episodes(cfg: C.TrainConfig, policy) -> dict:
     }
 
 
-def run_eval(cfg: C.TrainConfig, agent: Agent, state, fixed, key) -> dict:
-    """Test episodes with the trained policy (greedy or sampled, as ``cfg.eval_policy``)."""
+def run_eval(cfg: C.TrainConfig, agent: Agent, state, fixed, key, see=None) -> dict:
+    """Test episodes with the trained policy (greedy or sampled, as ``cfg.eval_policy``).
+
+    ``see(frames uint8[N, H, W, C], t) -> uint8[N, H, W, C]``, if given, is what the agent sees
+    instead of each frame (the studies' corrupted observations); the envs are unchanged."""
     k_eval = jax.random.fold_in(key, 2)
     if cfg.eval_policy == "greedy":
-        policy = lambda frames, t: agent.greedy_step(state, fixed, bridge.to_device(frames))
+        act = lambda frames, t: agent.greedy_step(state, fixed, bridge.to_device(frames))
     else:
-        policy = lambda frames, t: agent.policy_step(
+        act = lambda frames, t: agent.policy_step(
             state, fixed, bridge.to_device(frames), k_eval, jnp.int32(t)
         )[0]
+    policy = act if see is None else (lambda frames, t: act(see(frames, t), t))
     return _test_episodes(cfg, policy)
 
 
