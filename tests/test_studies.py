@@ -10,6 +10,8 @@ import numpy as np
 import pytest
 
 from experiments import study_noise as SN
+from experiments import study_resize as SR
+from experiments import study_sizes as SZ
 from experiments import study_sparsity as SP
 from experiments.train import parse
 from tests.test_train import SMALL, _quiet
@@ -96,3 +98,46 @@ def test_noise_study_on_a_trained_run(trained):
         assert rec["curves"][kind][0]["eval"] | {"wall_s": 0} == out.eval | {"wall_s": 0}
     assert (out.path / "study_noise.png").read_bytes()[:4] == b"\x89PNG"
     assert SN.main([*args, "--", "--salt-pepper", "2"]) == 2
+
+
+def test_resize_study_pairs_the_same_states(trained):
+    args, out = trained
+    assert SR.main([*args, "--", "--frames", "40"]) == 0
+    rec = json.loads((out.path / "study_resize.json").read_text())
+    assert rec["study"] == "resize" and rec["pairs"] == 40
+    # 160 x 120 is what the run trained on: eval.json's episodes exactly.
+    assert rec["evals"]["160x120"] | {"wall_s": 0} == out.eval | {"wall_s": 0}
+    assert 0 < rec["image_mse"] < 0.05 and rec["feature_mse"] >= 0
+
+
+def test_paired_engines_that_part_are_caught(trained, monkeypatch):
+    args, _ = trained
+    run = T.load_trained(parse(args))
+    import vrbfn_jax.envs.doom as doom
+
+    calls = {"n": 0}
+    original = doom.DoomEnv.step
+
+    def drift(self, action):  # now and then the 320 x 240 engine gets another action
+        calls["n"] += 1
+        if self.resolution == (320, 240) and calls["n"] % 10 == 0:
+            action = (action + 1) % self.action_space.n
+        return original(self, action)
+
+    monkeypatch.setattr(doom.DoomEnv, "step", drift)
+    with pytest.raises(SR.NotTheSameStates, match="parted"):
+        SR.paired_frames(parse(args), run, 200)
+
+
+def test_sizes_study_recomputes_the_masks(trained):
+    args, out = trained
+    assert SZ.main([*args, "--", "--sizes", "96"]) == 0
+    rec = json.loads((out.path / "study_sizes.json").read_text())
+    assert [s["size"] for s in rec["sizes"]] == [64, 96]
+    assert rec["sizes"][0]["eval"] | {"wall_s": 0} == out.eval | {"wall_s": 0}
+    assert rec["sizes"][1]["render"] == "320x240" and rec["sizes"][1]["eval"]["episodes"] == 3
+    # At the trained size the recomputed masks are the run's own.
+    run = T.load_trained(parse(args))
+    chex.assert_trees_all_equal(SZ.fixed_at(run, "vrbfn", 64), run.fixed)
+    cnn_args = [a if a != "vrbfn" else "cnn" for a in args] + ["--method", "cnn"]
+    assert SZ.main([*cnn_args, "--", "--sizes", "96"]) == 2

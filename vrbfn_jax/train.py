@@ -201,7 +201,7 @@ def _format_eval(ev: dict) -> str:
     return text
 
 
-def _test_episodes(cfg: C.TrainConfig, policy) -> dict:
+def _test_episodes(cfg: C.TrainConfig, policy, env_kwargs: dict | None = None) -> dict:
     """EVAL_EPISODES test episodes of ``policy(frames, t) -> actions``: eval.json's summary."""
     t0 = time.perf_counter()
     episodes = evaluate.run_episodes(
@@ -211,7 +211,7 @@ def _test_episodes(cfg: C.TrainConfig, policy) -> dict:
         cfg.eval_episodes,
         cfg.num_envs,
         C.num_workers(cfg),
-        C.env_kwargs(cfg),
+        C.env_kwargs(cfg) if env_kwargs is None else env_kwargs,
     )
     return {
         "policy": cfg.eval_policy,
@@ -221,11 +221,14 @@ def _test_episodes(cfg: C.TrainConfig, policy) -> dict:
     }
 
 
-def run_eval(cfg: C.TrainConfig, agent: Agent, state, fixed, key, see=None) -> dict:
+def run_eval(
+    cfg: C.TrainConfig, agent: Agent, state, fixed, key, see=None, env_kwargs=None
+) -> dict:
     """Test episodes with the trained policy (greedy or sampled, as ``cfg.eval_policy``).
 
     ``see(frames uint8[N, H, W, C], t) -> uint8[N, H, W, C]``, if given, is what the agent sees
-    instead of each frame (the studies' corrupted observations); the envs are unchanged."""
+    instead of each frame (the studies' corrupted observations); ``env_kwargs``, if given,
+    replace the run's (the studies' other renderings). Training's envs are the default."""
     k_eval = jax.random.fold_in(key, 2)
     if cfg.eval_policy == "greedy":
         act = lambda frames, t: agent.greedy_step(state, fixed, bridge.to_device(frames))
@@ -234,7 +237,7 @@ def run_eval(cfg: C.TrainConfig, agent: Agent, state, fixed, key, see=None) -> d
             state, fixed, bridge.to_device(frames), k_eval, jnp.int32(t)
         )[0]
     policy = act if see is None else (lambda frames, t: act(see(frames, t), t))
-    return _test_episodes(cfg, policy)
+    return _test_episodes(cfg, policy, env_kwargs)
 
 
 def random_policy(action_space, seed: int):
