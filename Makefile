@@ -18,7 +18,7 @@ ENVS          ?= $(ENV)
 METHODS       ?= $(METHOD)
 SEEDS         ?= $(SEED)
 
-.PHONY: install test exp sweep bench bench-peers tensorboard lab lint format notebooks lock clean
+.PHONY: install test exp sweep tables bench bench-peers tensorboard lab lint format notebooks lock clean
 
 install: $(STAMP)
 
@@ -58,6 +58,10 @@ exp: $(STAMP)
 sweep: $(STAMP)
 	$(PY) -m experiments.sweep --envs $(ENVS) --methods $(METHODS) --seeds $(SEEDS) \
 	    --steps $(STEPS) --eval-episodes $(EVAL_EPISODES) --runs $(RUNS) -- $(TRAIN_ARGS)
+
+# The paper's tables and figures from the run directories under results/ (and TABLE_ROOTS).
+tables: $(STAMP)
+	$(PY) -m experiments.aggregate --roots results $(TABLE_ROOTS)
 
 bench: $(STAMP)
 	$(PY) -m experiments.bench_extract

@@ -1,12 +1,14 @@
-"""Turn run directories into the paper's tables: ``results/table1.md`` (and ``.json``), ...
+"""``make tables``: the paper's tables and figures from run directories, beside its numbers.
 
     python -m experiments.aggregate                       # the runs committed under results/
     python -m experiments.aggregate --roots results runs  # and your own (results/ wins a tie)
 
 Each cell pools every seed found under ``<root>/<env>/<method>/seed<k>/`` at the given training
 budget (see ``experiments/tables.py`` for how), beside the paper's number; a cell with no run
-says so. Writes ``<out>/<table>.md`` and ``<out>/<table>.json`` for each table, with the
-command, commit and date.
+(or no study) says so. Tables 1 and 2 read ``eval.json``; Tables 3 to 5 the studies'
+``study_<name>.json``. Writes ``<out>/tables.md`` (every table), ``<out>/<table>.md`` and
+``<out>/<table>.json`` (with the command and commit), and ``<out>/figures/`` (training curves,
+noise curves). The same runs and commit give the same files.
 """
 
 from __future__ import annotations
@@ -14,10 +16,9 @@ from __future__ import annotations
 import dataclasses
 import json
 import sys
-import time
 from pathlib import Path
 
-from experiments import tables
+from experiments import figures, tables
 
 
 @dataclasses.dataclass(frozen=True)
@@ -32,6 +33,8 @@ class AggregateConfig:
     """Only runs trained for this many steps are pooled (0: any budget)."""
     tables: tuple[str, ...] = tuple(tables.BUILDERS)
     """Which tables to build."""
+    figures: bool = True
+    """Also draw the training and noise curves into ``<out>/figures/``."""
 
 
 def build(cfg: AggregateConfig, argv: list[str]) -> list[Path]:
@@ -43,21 +46,32 @@ def build(cfg: AggregateConfig, argv: list[str]) -> list[Path]:
     stamp = {
         "command": " ".join(["python -m experiments.aggregate", *argv]),
         "commit": rundir._git_commit(),
-        "date": time.strftime("%Y-%m-%d"),
     }
     suffix = "" if cfg.policy == "greedy" else f"_{cfg.policy}"
-    written = []
+    made = f"Made by `{stamp['command']}` at `{stamp['commit']}` from {len(runs)} run directories."
+    written, parts = [], []
     for name in cfg.tables:
         table = tables.BUILDERS[name](runs, cfg.policy, cfg.steps or None)
         md = out / f"{name}{suffix}.md"
-        md.write_text(
-            table.markdown() + f"\nMade by `{stamp['command']}` at `{stamp['commit']}` on "
-            f"{stamp['date']} from {len(runs)} run directories.\n"
-        )
+        md.write_text(table.markdown() + f"\n{made}\n")
         js = out / f"{name}{suffix}.json"
         js.write_text(json.dumps({**stamp, **table.to_json()}, indent=2, default=str) + "\n")
         written += [md, js]
-    return written
+        parts.append(table.markdown())
+    figs = figures.build(_budget(runs, cfg.steps), out / "figures") if cfg.figures else []
+    index = out / f"tables{suffix}.md"
+    links = "".join(f"- [{p.name}](figures/{p.name})\n" for p in figs)
+    index.write_text(
+        "# The paper's tables, ours beside its numbers\n\n"
+        + "\n".join(parts)
+        + (f"\n## Figures\n\n{links}" if links else "")
+        + f"\n{made}\n"
+    )
+    return [index, *written, *figs]
+
+
+def _budget(runs, steps: int):
+    return [r for r in runs if not steps or r.steps == steps]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -159,33 +159,41 @@ def cell(runs: list[Run], statistic: str, policy: str) -> dict | None:
 
 @dataclasses.dataclass(frozen=True)
 class Table:
-    """A rendered comparison: ``cells[method][env]`` (None: no run) beside the paper's."""
+    """A comparison grid: ``cells[row][column]`` (raw, None: no run), its rendering ``text``,
+    and the paper's ``paper[row][column]`` ((mean, std) or (mean, None), None: not given)."""
 
     name: str
     title: str
-    envs: tuple[str, ...]
-    methods: tuple[str, ...]
+    rows: tuple[str, ...]
+    row_labels: tuple[str, ...]
+    columns: tuple[str, ...]
     cells: dict
+    text: dict
     paper: dict
     notes: tuple[str, ...] = ()
 
     def markdown(self) -> str:
-        head = "| method | " + " | ".join(f"{e}: ours | {e}: paper" for e in self.envs) + " |"
-        lines = [f"## {self.title}", "", head, "|---" * (1 + 2 * len(self.envs)) + "|"]
-        for m in self.methods:
-            row = [LABELS[m]]
-            for e in self.envs:
-                row += [_fmt_cell(self.cells[m][e]), _fmt_paper(self.paper.get(e, {}).get(m))]
+        head = "| | " + " | ".join(f"{c}: ours | {c}: paper" for c in self.columns) + " |"
+        lines = [f"## {self.title}", "", head, "|---" * (1 + 2 * len(self.columns)) + "|"]
+        for r, label in zip(self.rows, self.row_labels, strict=True):
+            row = [label]
+            for c in self.columns:
+                row += [self.text[r][c], _fmt_paper(self.paper.get(r, {}).get(c))]
             lines.append("| " + " | ".join(row) + " |")
         lines += ["", *self.notes]
         return "\n".join(lines) + "\n"
 
     def to_json(self) -> dict:
-        return dataclasses.asdict(self) | {"paper": self.paper}
+        return dataclasses.asdict(self)
 
 
 def _num(x: float) -> str:
     return f"{x:.3g}" if abs(x) < 100 else f"{x:.0f}"
+
+
+def _seeds(c: dict) -> str:
+    spread = "" if c["seed_mean_std"] is None else f"; seed means sd {_num(c['seed_mean_std'])}"
+    return f"({c['seeds']} seed{'s' if c['seeds'] > 1 else ''}{spread})"
 
 
 def _fmt_cell(c: dict | None) -> str:
@@ -194,8 +202,7 @@ def _fmt_cell(c: dict | None) -> str:
     text = f"{_num(c['mean'])} +- {_num(c['std'])}"
     if "success_rate" in c:
         text += f", {c['success_rate']:.0%} successes"
-    spread = "" if c["seed_mean_std"] is None else f"; seed means sd {_num(c['seed_mean_std'])}"
-    return f"{text} ({c['seeds']} seed{'s' if c['seeds'] > 1 else ''}{spread})"
+    return f"{text} {_seeds(c)}"
 
 
 def _fmt_paper(p: tuple | None) -> str:
@@ -204,15 +211,26 @@ def _fmt_paper(p: tuple | None) -> str:
     return _num(p[0]) if p[1] is None else f"{_num(p[0])} +- {_num(p[1])}"
 
 
+def _budget(runs: list[Run], steps: int | None) -> list[Run]:
+    return [r for r in runs if steps is None or r.steps == steps]
+
+
 def _grid(runs: list[Run], envs, policy: str, steps: int | None) -> dict:
     cells = {}
     for m in METHODS:
         cells[m] = {}
         for e in envs:
-            here = [r for r in runs if (r.env, r.method) == (e, m)]
-            here = [r for r in here if steps is None or r.steps == steps]
+            here = _budget([r for r in runs if (r.env, r.method) == (e, m)], steps)
             cells[m][e] = cell(here, STATISTIC[e], policy)
     return cells
+
+
+def _text(cells: dict, fmt=_fmt_cell) -> dict:
+    return {r: {c: fmt(v) for c, v in row.items()} for r, row in cells.items()}
+
+
+def _by_method(paper_by_env: dict, envs, methods) -> dict:
+    return {m: {e: paper_by_env.get(e, {}).get(m) for e in envs} for m in methods}
 
 
 def _notes(policy: str, steps: int | None) -> tuple[str, ...]:
@@ -224,30 +242,236 @@ def _notes(policy: str, steps: int | None) -> tuple[str, ...]:
     )
 
 
-def table1(runs: list[Run], policy: str = "greedy", steps: int | None = 1_000_000) -> Table:
-    """The paper's Table 1: ViZDoom, native reward."""
+def _results_table(name, title, envs, runs, policy, steps) -> Table:
+    cells = _grid(runs, envs, policy, steps)
     return Table(
-        "table1",
-        "Table 1: ViZDoom tasks, native reward (1000 test episodes per seed)",
-        ENVS_T1,
+        name,
+        title,
         METHODS,
-        _grid(runs, ENVS_T1, policy, steps),
-        {e: PAPER[e] for e in ENVS_T1},
+        tuple(LABELS[m] for m in METHODS),
+        envs,
+        cells,
+        _text(cells),
+        _by_method(PAPER, envs, METHODS),
         _notes(policy, steps),
     )
+
+
+def table1(runs: list[Run], policy: str = "greedy", steps: int | None = 1_000_000) -> Table:
+    """The paper's Table 1: ViZDoom, native reward."""
+    title = "Table 1: ViZDoom tasks, native reward (1000 test episodes per seed)"
+    return _results_table("table1", title, ENVS_T1, runs, policy, steps)
 
 
 def table2(runs: list[Run], policy: str = "greedy", steps: int | None = 1_000_000) -> Table:
     """The paper's Table 2: PyBullet tasks; loc's native return, reach's outcome (+1/-1)."""
+    title = "Table 2: PyBullet tasks: loc native return, reach outcome (+1 success, -1 failure)"
+    return _results_table("table2", title, ENVS_T2, runs, policy, steps)
+
+
+# -- the studies (section 7), read from each run's study_<name>.json -------------------------
+
+PAPER_T3 = {  # 320 x 240 rescaled to 64 x 64
+    "vrbfn": {"dtc": (14.69, 6.79), "hgs": (698, 417), "mwh": (0.78, 0.43)},
+    "resnet": {"dtc": (6.19, 5.83), "hgs": (338, 101), "mwh": (0.09, 0.51)},
+    "cnn": {"dtc": (1.01, 1.75), "hgs": (348, 103), "mwh": (-0.10, 0.31)},
+    "cnn_auto": {"dtc": (0.33, 1.03), "hgs": (342, 101), "mwh": (0.06, 0.49)},
+    "cnn_rdm": {"dtc": (5.03, 3.19), "hgs": (501, 279), "mwh": (0.1, 0.51)},
+    "auto": {"dtc": (-0.07, 0.91), "hgs": (311, 80), "mwh": (-0.21, None)},
+}
+PAPER_FEATURE_MSE_DTC = {"auto": 7.53, "resnet": 0.52, "cnn_rdm": 0.04, "vrbfn": 0.003}
+PAPER_T4 = {  # (size, method); the paper's 128 x 128 dtc cells are unreadable in its text
+    "128 vrbfn": {"hgs": (777, 444), "mwh": (0.69, 0.50)},
+    "128 resnet": {"hgs": (300, 50), "mwh": (-0.16, 0.21)},
+    "256 vrbfn": {"dtc": (16.62, 3.18), "hgs": (710, 431), "mwh": (0.51, 0.57)},
+    "256 resnet": {"dtc": (-0.71, 0.65), "hgs": (306, 57), "mwh": (-0.18, 0.17)},
+}
+TAU_COLUMNS = ("none", "0.01", "0.1", "0.2")
+PAPER_T5 = {  # vrbfn: % inactive (mean, std over 5 seeds) and the reward without them
+    "dtc %": {"none": (0, None), "0.01": (36, 1), "0.1": (51, 1), "0.2": (60, 1)},
+    "dtc reward": {
+        "none": (18.7, 4.8),
+        "0.01": (17.9, 3.9),
+        "0.1": (18.97, 3.18),
+        "0.2": (16.91, 4.58),
+    },
+    "hgs %": {"none": (0, None), "0.01": (42, 0.5), "0.1": (52, 1), "0.2": (57, 1)},
+    "hgs reward": {"none": (744, 435), "0.01": (773, 465), "0.1": (706, 429), "0.2": (712, 441)},
+    "mwh %": {"none": (0, None), "0.01": (13, 1), "0.1": (21, 2), "0.2": (26, 3)},
+    "mwh reward": {
+        "none": (0.75, 0.47),
+        "0.01": (0.73, 0.48),
+        "0.1": (0.72, 0.48),
+        "0.2": (0.72, 0.49),
+    },
+    "loc %": {"none": (0, None), "0.01": (12, 1), "0.1": (26, 1), "0.2": (32, 1)},
+    "loc reward": {
+        "none": (0.45, 0.86),
+        "0.01": (0.23, 0.93),
+        "0.1": (0.32, 0.90),
+        "0.2": (0.15, 0.96),
+    },
+    "reach %": {"none": (0, None), "0.01": (18, 1), "0.1": (32, 1.5), "0.2": (39, 1)},
+    "reach reward": {
+        "none": (-0.6, 0.72),
+        "0.01": (-0.43, 0.64),
+        "0.1": (-0.52, 0.6),
+        "0.2": (-0.68, 0.5),
+    },
+}
+STUDY_METHODS = ("vrbfn", "resnet", "cnn", "cnn_auto", "cnn_rdm", "auto")
+
+
+def study_of(run: Run, name: str) -> dict | None:
+    f = run.path / f"study_{name}.json"
+    return json.loads(f.read_text()) if f.exists() else None
+
+
+def _pool_evals(evals: list[dict], statistic: str) -> dict | None:
+    if not evals:
+        return None
+    return pool([{"n": ev["episodes"], **ev[statistic]} for ev in evals])
+
+
+def table3(runs: list[Run], policy: str = "greedy", steps: int | None = 1_000_000) -> Table:
+    """The paper's Table 3: frames rendered at 320 x 240, and the distances on paired states."""
+    cells, text = {}, {}
+    for m in STUDY_METHODS:
+        cells[m], text[m] = {}, {}
+        for e in ENVS_T1:
+            recs = [
+                s
+                for r in _budget(runs, steps)
+                if (r.env, r.method) == (e, m) and (s := study_of(r, "resize"))
+            ]
+            c = _pool_evals([s["evals"]["320x240"] for s in recs], "native_return")
+            if c is not None:
+                c["image_mse"] = sum(s["image_mse"] for s in recs) / len(recs)
+                c["feature_mse"] = sum(s["feature_mse"] for s in recs) / len(recs)
+                at = _pool_evals([s["evals"]["160x120"] for s in recs], "native_return")
+                c["trained_resolution_mean"] = at["mean"]
+            cells[m][e] = c
+            text[m][e] = (
+                "no study"
+                if c is None
+                else (
+                    f"{_num(c['mean'])} +- {_num(c['std'])} {_seeds(c)}; at 160x120 "
+                    f"{_num(c['trained_resolution_mean'])}; MSE image {c['image_mse']:.3g}, "
+                    f"features {c['feature_mse']:.3g}"
+                )
+            )
+    paper = {m: dict(PAPER_T3[m]) for m in STUDY_METHODS}
+    notes = (
+        "Ours: `study_resize`, the run's eval policy; MSEs are means over seeds, on the same game "
+        "states rendered both ways. Paper, dtc: image MSE 0.01; feature MSE "
+        + ", ".join(f"{LABELS[m]} {v}" for m, v in PAPER_FEATURE_MSE_DTC.items())
+        + ".",
+    )
     return Table(
-        "table2",
-        "Table 2: PyBullet tasks: loc native return, reach outcome (+1 success, -1 failure)",
-        ENVS_T2,
-        METHODS,
-        _grid(runs, ENVS_T2, policy, steps),
-        {e: PAPER[e] for e in ENVS_T2},
-        _notes(policy, steps),
+        "table3",
+        "Table 3: ViZDoom frames rendered at 320 x 240, rescaled to 64 x 64",
+        STUDY_METHODS,
+        tuple(LABELS[m] for m in STUDY_METHODS),
+        ENVS_T1,
+        cells,
+        text,
+        paper,
+        notes,
     )
 
 
-BUILDERS = {"table1": table1, "table2": table2}
+def table4(runs: list[Run], policy: str = "greedy", steps: int | None = 1_000_000) -> Table:
+    """The paper's Table 4: vrbfn and resnet on larger frames."""
+    rows = tuple(f"{size} {m}" for size in (128, 256) for m in ("vrbfn", "resnet"))
+    cells, text = {}, {}
+    for row in rows:
+        size, m = row.split()
+        cells[row], text[row] = {}, {}
+        for e in ENVS_T1:
+            evals = [
+                p["eval"]
+                for r in _budget(runs, steps)
+                if (r.env, r.method) == (e, m) and (s := study_of(r, "sizes"))
+                for p in s["sizes"]
+                if p["size"] == int(size)
+            ]
+            cells[row][e] = _pool_evals(evals, "native_return")
+            text[row][e] = "no study" if not evals else _fmt_cell(cells[row][e])
+    return Table(
+        "table4",
+        "Table 4: larger frames without retraining (vrbfn: masks recomputed; resnet: pooling)",
+        rows,
+        tuple(f"{r.split()[0]} x {r.split()[0]}, {LABELS[r.split()[1]]}" for r in rows),
+        ENVS_T1,
+        cells,
+        text,
+        PAPER_T4,
+        ("Ours: `study_sizes`, the run's eval policy, pooled over seeds.",),
+    )
+
+
+def table5(runs: list[Run], policy: str = "greedy", steps: int | None = 1_000_000) -> Table:
+    """The paper's Table 5: vrbfn's inactive inputs per tau, and the reward without them."""
+    rows, cells, text = [], {}, {}
+    for e in (*ENVS_T1, *ENVS_T2):
+        recs = [
+            (r, s)
+            for r in _budget(runs, steps)
+            if (r.env, r.method) == (e, "vrbfn") and (s := study_of(r, "sparsity"))
+        ]
+        share, reward = f"{e} %", f"{e} reward"
+        rows += [share, reward]
+        cells[share], cells[reward], text[share], text[reward] = {}, {}, {}, {}
+        for col in TAU_COLUMNS:
+            if not recs:
+                cells[share][col] = cells[reward][col] = None
+                text[share][col] = text[reward][col] = "no study"
+                continue
+            if col == "none":
+                cells[share][col] = {"mean": 0.0}
+                text[share][col] = "0%"
+                c = _pool_evals([r.evals["greedy"] for r, _ in recs], STATISTIC[e])
+            else:
+                tau = float(col)
+                # The paper's share: over 5 extractor seeds (those of the first run studied).
+                sh, taus = recs[0][1]["inactive_share"], recs[0][1]["taus"]
+                if tau not in taus:
+                    cells[share][col] = cells[reward][col] = None
+                    text[share][col] = text[reward][col] = "tau not studied"
+                    continue
+                i = taus.index(tau)
+                mean = sh.get("mean", sh["run"])[i]
+                std = sh["std"][i] if "std" in sh else None
+                cells[share][col] = {"mean": 100 * mean, "std": None if std is None else 100 * std}
+                text[share][col] = f"{100 * mean:.0f}%" + (
+                    "" if std is None else f" +- {100 * std:.1f}%"
+                )
+                c = _pool_evals([s["pruned"][i]["eval"] for _, s in recs], STATISTIC[e])
+            cells[reward][col] = c
+            text[reward][col] = _fmt_cell(c)
+    return Table(
+        "table5",
+        "Table 5: vrbfn's inactive inputs (largest value over 1000 frames below tau) and the "
+        "reward without them",
+        tuple(rows),
+        tuple(rows),
+        TAU_COLUMNS,
+        cells,
+        text,
+        PAPER_T5,
+        (
+            "Ours: `study_sparsity`; the inactive share is the mean +- std over extractor seeds 0 "
+            "to 4 on the first seed's frames, the reward without them pooled over the seeds "
+            "studied "
+            "(reach: the outcome, +1/-1).",
+        ),
+    )
+
+
+BUILDERS = {
+    "table1": table1,
+    "table2": table2,
+    "table3": table3,
+    "table4": table4,
+    "table5": table5,
+}

@@ -141,3 +141,57 @@ def test_sizes_study_recomputes_the_masks(trained):
     chex.assert_trees_all_equal(SZ.fixed_at(run, "vrbfn", 64), run.fixed)
     cnn_args = [a if a != "vrbfn" else "cnn" for a in args] + ["--method", "cnn"]
     assert SZ.main([*cnn_args, "--", "--sizes", "96"]) == 2
+
+
+def _ev(mean, std, n=2):
+    stat = {"mean": mean, "std": std}
+    return {"policy": "greedy", "episodes": n, "native_return": stat, "return": stat}
+
+
+def test_study_tables_from_fixture_run_directories(tmp_path):
+    from experiments import aggregate, tables
+    from tests.test_sweep import _fixture_run
+
+    root = tmp_path / "results"
+    a = _fixture_run(root, "dtc", "vrbfn", 0, [10.0, 20.0])
+    b = _fixture_run(root, "dtc", "vrbfn", 1, [30.0, 30.0])
+    for path, (m320, m160) in ((a, (5.0, 15.0)), (b, (7.0, 30.0))):
+        resize = {
+            "evals": {"320x240": _ev(m320, 1.0), "160x120": _ev(m160, 1.0)},
+            "image_mse": 0.01 if path == a else 0.03,
+            "feature_mse": 0.002,
+        }
+        (path / "study_resize.json").write_text(json.dumps(resize))
+    sparsity = {
+        "taus": [0.01, 0.1],
+        "inactive_share": {"run": [0.3, 0.5], "mean": [0.36, 0.51], "std": [0.01, 0.02]},
+        "pruned": [{"tau": 0.01, "eval": _ev(18.0, 2.0)}, {"tau": 0.1, "eval": _ev(16.0, 0.0)}],
+    }
+    (a / "study_sparsity.json").write_text(json.dumps(sparsity))
+    rows = "".join(f"{u},{1000 * u},{u * 1.5}\n" for u in range(1, 11))
+    (a / "metrics.csv").write_text("update,env_steps,native_return_mean\n" + rows)
+
+    runs = tables.find_runs([root])
+    t3 = tables.table3(runs)
+    c = t3.cells["vrbfn"]["dtc"]
+    # 320 x 240: seeds of mean 5 and 7 (std 1 each, 2 episodes): pooled mean 6, std sqrt(2).
+    assert c["mean"] == 6.0 and abs(c["std"] - 2**0.5) < 1e-12 and c["seeds"] == 2
+    assert abs(c["image_mse"] - 0.02) < 1e-12 and c["trained_resolution_mean"] == 22.5
+    assert t3.cells["vrbfn"]["hgs"] is None and t3.text["cnn"]["dtc"] == "no study"
+    t5 = tables.table5(runs)
+    assert (
+        t5.text["dtc %"]["0.01"] == "36% +- 1.0%" and t5.text["dtc %"]["0.2"] == "tau not studied"
+    )
+    assert t5.cells["dtc reward"]["0.1"]["mean"] == 16.0
+    assert t5.cells["dtc reward"]["none"]["mean"] == 15.0  # eval.json of the runs studied: seed 0
+    assert t5.text["hgs %"]["0.1"] == "no study"
+
+    out = tmp_path / "tables"
+    assert aggregate.main(["--roots", str(root), "--out", str(out)]) == 0
+    md = (out / "tables.md").read_text()
+    assert "## Table 3" in md and "## Table 5" in md and "figure9_vizdoom.png" in md
+    first = {p.name: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    assert aggregate.main(["--roots", str(root), "--out", str(out)]) == 0
+    assert {
+        p.name: p.read_bytes() for p in out.rglob("*") if p.is_file()
+    } == first  # the same files

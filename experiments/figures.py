@@ -1,0 +1,115 @@
+"""Figures from run directories: the paper's training curves (Figures 9 and 10) and the noise
+curves of ``study_noise``, drawn from the same ``Run``s as the tables (``experiments/tables.py``).
+
+Training curves: per task, one line per method: the mean over seeds of the training episodes'
+native return (``metrics.csv``, smoothed over 5 rows) in bold, the spread of the seeds (min to
+max) shaded.
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+
+from experiments import tables
+
+
+def _curve(run: tables.Run) -> tuple[np.ndarray, np.ndarray] | None:
+    f = run.path / "metrics.csv"
+    if not f.exists():
+        return None
+    rows = list(csv.DictReader(f.open()))
+    x = np.array([float(r["env_steps"]) for r in rows])
+    y = np.array([float(r["native_return_mean"]) for r in rows])
+    ok = np.isfinite(y)
+    if ok.sum() < 2:
+        return None
+    y = np.interp(x, x[ok], y[ok])
+    k = min(5, len(y))
+    smooth = np.convolve(np.pad(y, (k - 1, 0), mode="edge"), np.ones(k) / k, mode="valid")
+    return x, smooth
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def training_curves(runs: list[tables.Run], envs, path: Path, title: str) -> Path | None:
+    """One panel per env; ``None`` if no run has a curve."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, len(envs), figsize=(4.3 * len(envs), 3.3), squeeze=False)
+    drawn = False
+    for ax, env in zip(axes[0], envs, strict=True):
+        for m in tables.METHODS:
+            curves = [c for r in runs if (r.env, r.method) == (env, m) and (c := _curve(r))]
+            if not curves:
+                continue
+            n = min(len(c[0]) for c in curves)
+            x = curves[0][0][:n]
+            ys = np.stack([c[1][:n] for c in curves])
+            line = ax.plot(x, ys.mean(0), lw=2, label=f"{tables.LABELS[m]} ({len(curves)})")
+            if len(curves) > 1:
+                ax.fill_between(x, ys.min(0), ys.max(0), color=line[0].get_color(), alpha=0.2)
+            drawn = True
+        ax.set_title(env)
+        ax.set_xlabel("env steps")
+        ax.set_ylabel("training native return")
+        ax.grid(alpha=0.3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7)
+    fig.suptitle(title)
+    fig.tight_layout()
+    if drawn:
+        fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path if drawn else None
+
+
+def noise_curves(runs: list[tables.Run], path: Path) -> Path | None:
+    """Per env with a noise study: test score against the noise level, one line per method."""
+    studied = [(r, s) for r in runs if (s := tables.study_of(r, "noise"))]
+    envs = sorted({r.env for r, _ in studied})
+    if not envs:
+        return None
+    plt = _plt()
+    fig, axes = plt.subplots(len(envs), 2, figsize=(8.6, 3.1 * len(envs)), squeeze=False)
+    for row, env in zip(axes, envs, strict=True):
+        for ax, kind in zip(row, ("gaussian", "salt_pepper"), strict=True):
+            for m in tables.METHODS:
+                recs = [s for r, s in studied if (r.env, r.method) == (env, m)]
+                if not recs:
+                    continue
+                levels = [p["level"] for p in recs[0]["curves"][kind]]
+                means = [
+                    np.mean([s["curves"][kind][i]["eval"]["native_return"]["mean"] for s in recs])
+                    for i in range(len(levels))
+                ]
+                ax.plot(levels, means, "o-", label=f"{tables.LABELS[m]} ({len(recs)})")
+            ax.set_title(f"{env}: {kind.replace('_', '-')}")
+            ax.set_xlabel("sigma" if kind == "gaussian" else "share of pixels")
+            ax.set_ylabel("test native return")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def build(runs: list[tables.Run], out: Path) -> list[Path]:
+    out.mkdir(parents=True, exist_ok=True)
+    made = [
+        training_curves(runs, tables.ENVS_T1, out / "figure9_vizdoom.png", "ViZDoom (Figure 9)"),
+        training_curves(
+            runs, tables.ENVS_T2, out / "figure10_pybullet.png", "PyBullet (Figure 10)"
+        ),
+        noise_curves(runs, out / "noise.png"),
+    ]
+    return [p for p in made if p is not None]
