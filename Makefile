@@ -45,7 +45,7 @@ tensorboard: $(VIZ)
 	$(VENV)/bin/tensorboard --logdir $(RUNS)
 
 lab: $(VIZ)
-	$(VENV)/bin/jupyter lab notebooks/ $(if $(filter 0,$(shell id -u)),--allow-root)
+	PYTHONPATH=$(CURDIR) $(VENV)/bin/jupyter lab notebooks/ $(if $(filter 0,$(shell id -u)),--allow-root)
 
 test: $(STAMP)
 	$(PY) -m pytest -q
@@ -80,7 +80,8 @@ format: $(STAMP)
 
 notebooks: $(STAMP)
 	$(PY) -m jupytext --sync notebooks/*.py
-	$(PY) -m pytest -q --nbmake notebooks/
+	$(PY) -m pytest -q --nbmake notebooks/activation_maps.ipynb
+	$(PY) -m pytest -q tests/test_notebook.py   # trained_agent, on a tiny run it trains
 
 # Re-resolve the newest versions allowed by pyproject.toml and pin them for CI.
 lock:

@@ -15,7 +15,11 @@ def _code_cells(nb) -> list[str]:
     return [c.source.strip() for c in nb.cells if c.cell_type == "code"]
 
 
-@pytest.mark.parametrize("name", ["activation_maps"])
+NAMES = ["activation_maps", "trained_agent"]
+ROOT = NOTEBOOKS.parent
+
+
+@pytest.mark.parametrize("name", NAMES)
 def test_pair_in_sync(name):
     py = jupytext.read(NOTEBOOKS / f"{name}.py")
     ipynb = nbformat.read(NOTEBOOKS / f"{name}.ipynb", as_version=4)
@@ -24,9 +28,20 @@ def test_pair_in_sync(name):
     )
 
 
-@pytest.mark.parametrize("name", ["activation_maps"])
+@pytest.mark.parametrize("name", NAMES)
 def test_notebook_runs(name, tmp_path, monkeypatch):
     monkeypatch.setenv("VRBFN_NOTEBOOK_SMALL", "1")
+    monkeypatch.setenv("PYTHONPATH", str(ROOT))  # as make lab: experiments.* from the checkout
+    if name == "trained_agent":  # a tiny trained run for it to look at
+        import json
+
+        from experiments.train import parse
+        from tests.test_train import SMALL, _quiet
+        from vrbfn_jax import train as T
+
+        args = [*SMALL, "--runs", str(tmp_path / "runs")]
+        T.train(parse(args), log=_quiet, progress=False)
+        monkeypatch.setenv("VRBFN_RUN_ARGS", json.dumps(args))
     monkeypatch.setenv("MPLBACKEND", "Agg")
     monkeypatch.chdir(tmp_path)  # vizdoom writes _vizdoom.ini into the working directory
     nb = jupytext.read(NOTEBOOKS / f"{name}.py")
@@ -35,4 +50,11 @@ def test_notebook_runs(name, tmp_path, monkeypatch):
     )
     client.execute(env=dict(os.environ))
     errors = [o for c in nb.cells for o in c.get("outputs", []) if o.get("output_type") == "error"]
-    assert not errors
+    assert not errors, errors
+    if name == "trained_agent":
+        gif = tmp_path / "runs/hgs/vrbfn/seed0/greedy_episode.gif"
+        assert gif.read_bytes()[:3] == b"GIF"
+        images = [
+            o for c in nb.cells for o in c.get("outputs", []) if "image/png" in o.get("data", {})
+        ]
+        assert images  # the activation and reliance maps were drawn
