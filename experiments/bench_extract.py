@@ -39,8 +39,16 @@ def main(argv: list[str] | None = None) -> dict:
     a = jnp.asarray(rng.random((2 * c * b, hw * hw), dtype=np.float32))
     g = jnp.asarray(rng.random((hw * hw, args.fields), dtype=np.float32))
     gemm = jax.jit(lambda x, y: jnp.dot(x, y, precision=jax.lax.Precision.HIGHEST))
+    # The pruned extractor of Table 5 at the paper's hgs share for tau 0.1 (52 % of the inputs
+    # inactive): every other field kept, so that its cost is what matters, not which fields.
+    kept = np.arange(0, args.fields, 2)
+    p_half, m_half = E.select(params, m, kept)
     fast = time_interleaved(
-        {"extract": lambda: E.extract(params, m, imgs), "gemm": lambda: gemm(a, g)},
+        {
+            "extract": lambda: E.extract(params, m, imgs),
+            "extract_pruned": lambda: E.extract(p_half, m_half, imgs),
+            "gemm": lambda: gemm(a, g),
+        },
         reps=args.reps,
     )
     t_fast, t_gemm = fast["extract"], fast["gemm"]
@@ -49,13 +57,21 @@ def main(argv: list[str] | None = None) -> dict:
     fps = {
         "extract": b / t_fast,
         "extract_reference": args.ref_batch / t_ref,
+        "extract_pruned": b / fast["extract_pruned"],
         "gemm_roofline": b / t_gemm,
     }
     figures = {
-        "settings": {"batch": b, "ref_batch": args.ref_batch, "size": hw, "fields": args.fields},
+        "settings": {
+            "batch": b,
+            "ref_batch": args.ref_batch,
+            "size": hw,
+            "fields": args.fields,
+            "pruned_fields": len(kept),
+        },
         "frames_per_s": {k: round(v, 1) for k, v in fps.items()},
         "ratio_extract_to_gemm": round(fps["extract"] / fps["gemm_roofline"], 3),
         "ratio_extract_to_reference": round(fps["extract"] / fps["extract_reference"], 1),
+        "ratio_pruned_to_full": round(fps["extract_pruned"] / fps["extract"], 2),
         "targets": {"extract_to_gemm": ">= 0.8", "extract_to_reference": ">= 20"},
     }
     print(f"VRBFN extraction, {hw}x{hw}x{c}, {args.fields} fields, batch {b} ({jax.devices()[0]})")
@@ -64,6 +80,7 @@ def main(argv: list[str] | None = None) -> dict:
         print(f"  {k:<20}{v:>12.0f}")
     print(f"  extract / GEMM      {figures['ratio_extract_to_gemm']:>12.3f}   (target >= 0.8)")
     print(f"  extract / reference {figures['ratio_extract_to_reference']:>12.1f}   (target >= 20)")
+    print(f"  pruned / full       {figures['ratio_pruned_to_full']:>12.2f}   (half the fields)")
     path = write_result(
         "bench_extract",
         figures,

@@ -236,3 +236,19 @@ def test_helpers(params):
     assert np.all(painted >= np.asarray(feats).reshape(334, 3) - 1e-6)
     with pytest.raises(ValueError, match="features must have shape"):
         E.activation_map(m, feats[:-1], 64, 32)
+
+
+def test_a_pruned_extractor_gives_the_full_features_at_the_kept_indices():
+    params = E.init(jax.random.key(3), num_fields=40, channels=3)
+    m = E.masks(params, 32, 32)
+    imgs = jnp.asarray(np.random.default_rng(0).integers(0, 256, (5, 32, 32, 3), np.uint8))
+    kept = np.array([0, 3, 4, 17, 39])
+    sub_p, sub_m = E.select(params, m, kept)
+    full = E.extract(params, m, imgs)
+    got = E.extract(sub_p, sub_m, imgs)
+    assert got.shape == (5, 15)
+    idx = E.feature_indices(kept, 3)
+    assert idx.tolist()[:6] == [0, 1, 2, 9, 10, 11]
+    np.testing.assert_allclose(got, full[:, idx], rtol=1e-6, atol=1e-7)
+    with pytest.raises(ValueError, match="fields must be indices"):
+        E.select(params, m, [40])

@@ -35,6 +35,8 @@ __all__ = [
     "field_geometry",
     "field_map",
     "activation_map",
+    "select",
+    "feature_indices",
 ]
 
 _FLOAT_DTYPES = (jnp.float32, jnp.float16, jnp.bfloat16)
@@ -257,6 +259,25 @@ def extract(params: RBFParams, m: jax.Array, images) -> jax.Array:
     """
     _check_inputs(params, m, images)
     return _extract(params, m, images)
+
+
+def select(params: RBFParams, m: jax.Array, fields) -> tuple[RBFParams, jax.Array]:
+    """The extractor restricted to ``fields`` (int[K]): ``(params, masks)`` of K fields, whose
+    features are the full extractor's at :func:`feature_indices` (the pruned VRBFN of the
+    paper's Table 5: the inactive fields are not computed at all).
+
+    Each mask row is normalised on its own, so the rows kept are the same numbers.
+    """
+    idx = np.asarray(fields, np.int64)
+    if idx.ndim != 1 or (idx.size and (idx.min() < 0 or idx.max() >= params.num_fields)):
+        raise ValueError(f"fields must be indices in [0, {params.num_fields}), got {fields!r}")
+    return RBFParams(*(jnp.asarray(a)[idx] for a in params)), jnp.asarray(m)[idx]
+
+
+def feature_indices(fields, channels: int) -> np.ndarray:
+    """int[K*C]: where the features of ``fields`` sit in the full, field-major feature vector."""
+    idx = np.asarray(fields, np.int64)
+    return (idx[:, None] * channels + np.arange(channels)[None, :]).reshape(-1)
 
 
 @jax.jit
