@@ -314,21 +314,32 @@ def test_a_corrupt_checkpoint_is_skipped_for_the_newest_good_one(tmp_path, monke
     assert len(err.splitlines()) == 1 and "none of the checkpoints" in err, err
 
 
-def _engines() -> set[int]:
+def _engines(tag: str) -> set[int]:
+    """The ViZDoom engines started under ``VRBFN_TEST_TAG=tag`` (they inherit the trainer's
+    environment), so that other runs on the machine do not count."""
     import psutil
 
-    return {p.pid for p in psutil.process_iter(["name"]) if p.info["name"] == "vizdoom"}
+    out = set()
+    for p in psutil.process_iter(["name"]):
+        if p.info["name"] != "vizdoom":
+            continue
+        try:
+            if p.environ().get("VRBFN_TEST_TAG") == tag:
+                out.add(p.pid)
+        except (psutil.NoSuchProcess, psutil.AccessDenied, psutil.ZombieProcess):
+            pass
+    return out
 
 
 @pytest.mark.parametrize("workers", ["0", "2"])
 def test_a_killed_trainer_leaves_no_simulator_behind(tmp_path, workers):
     """SIGKILL gives the trainer no chance to close its games: the watchdog (``envs.reaper``)
     must, in the threaded mode (engines are the trainer's children) and the worker mode."""
-    before = _engines()
+    tag = f"{os.getpid()}-{workers}-{time.monotonic_ns()}"
     args = [*SMALL, "--eval-episodes", "0", "--num-workers", workers, "--runs", str(tmp_path)]
-    out = _run_cli(args, tmp_path, {"VRBFN_FAULT": "kill@1"})
+    out = _run_cli(args, tmp_path, {"VRBFN_FAULT": "kill@1", "VRBFN_TEST_TAG": tag})
     assert out.returncode == -9, out.stderr
     deadline = time.monotonic() + 15
-    while (left := _engines() - before) and time.monotonic() < deadline:
+    while (left := _engines(tag)) and time.monotonic() < deadline:
         time.sleep(0.2)
     assert not left, f"{len(left)} ViZDoom engines outlived the trainer"
