@@ -155,6 +155,21 @@ def test_config_mismatch_refused_unless_overwrite(tmp_path):
     assert rundir.read_config(out.path)["rollout_steps"] == 64
 
 
+def test_only_the_methods_own_section_is_compared():
+    saved = C.to_dict(C.TrainConfig(method="vrbfn"))
+    other_auto = C.TrainConfig(method="vrbfn", auto=C.AutoConfig(epochs=3, plateau=0.0))
+    assert C.differences(saved, C.to_dict(other_auto)) == []  # auto.* does not touch vrbfn
+    other_rbf = C.TrainConfig(method="vrbfn", vrbfn=C.VRBFNConfig(num_fields=100))
+    assert C.differences(saved, C.to_dict(other_rbf)) == ["vrbfn.num_fields: 334 -> 100"]
+    auto = C.to_dict(C.TrainConfig(method="auto"))
+    auto_other = C.to_dict(C.TrainConfig(method="auto", auto=C.AutoConfig(epochs=3)))
+    assert C.differences(auto, auto_other) == ["auto.epochs: 12 -> 3"]
+    del auto["auto"]["plateau"]  # a run made before the field existed
+    assert "auto.plateau: None -> 0.05" in C.differences(
+        auto, C.to_dict(C.TrainConfig(method="auto"))
+    )
+
+
 def test_sigkill_then_resume_is_bit_identical(tmp_path):
     # One worker process: when the trainer is killed, the worker sees its pipe close and shuts
     # its simulators down.

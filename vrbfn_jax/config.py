@@ -240,13 +240,21 @@ def to_dict(cfg) -> dict:
 
 # Fields that change where a run lives or how it is driven, not what it computes.
 NOT_COMPARED = ("runs", "overwrite", "eval_episodes", "eval_policy", "num_workers")
+# Each method's own settings: another method's section does not change what a run computes, so a
+# run is not refused for it (a new auto.* default must not orphan every vrbfn run).
+SECTIONS = {"vrbfn": "vrbfn", "cnn": "cnn", "cnn_auto": "cnn", "cnn_rdm": "cnn"}
+SECTIONS |= {"auto": "auto", "resnet": "resnet", "random": None}
 
 
 def differences(saved: dict, current: dict, prefix: str = "") -> list[str]:
-    """The fields (dotted names) whose values differ between two config dicts."""
+    """The fields (dotted names) whose values differ between two config dicts. At the top level
+    of a run's config, the method sections other than the method's own are not compared."""
     out = []
+    unused = set()
+    if not prefix and current.get("method") in SECTIONS:
+        unused = set(SECTIONS.values()) - {SECTIONS[current["method"]], None}
     for key in sorted(set(saved) | set(current)):
-        if not prefix and key in NOT_COMPARED:
+        if not prefix and (key in NOT_COMPARED or key in unused):
             continue
         a, b = saved.get(key), current.get(key)
         if isinstance(a, dict) and isinstance(b, dict):
