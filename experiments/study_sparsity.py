@@ -26,7 +26,6 @@ from __future__ import annotations
 import sys
 import time
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -66,14 +65,9 @@ def gather_frames(cfg: C.TrainConfig, run: T.Trained, n: int) -> np.ndarray:
 
 def heads_input(run: T.Trained, fixed: dict, frames: np.ndarray, batch: int = 200) -> np.ndarray:
     """``float32[n, F]``: what the heads read for each frame, with extractor params ``fixed``."""
-    agent = run.agent
-    f = jax.jit(lambda fx, x: agent.learner.embed(run.state, agent.method.features(fx, x)))
-    return np.concatenate(
-        [
-            np.asarray(f(fixed, jnp.asarray(frames[i : i + batch])))
-            for i in range(0, len(frames), batch)
-        ]
-    )
+    step = run.agent.heads_input
+    chunks = [frames[i : i + batch] for i in range(0, len(frames), batch)]
+    return np.concatenate([np.asarray(step(run.state, fixed, jnp.asarray(c))) for c in chunks])
 
 
 def inactive(x: np.ndarray, tau: float) -> np.ndarray:
@@ -100,8 +94,7 @@ def prune(state, dead: np.ndarray):
 
 def extractor(cfg: C.TrainConfig, run: T.Trained, seed: int, obs_shape) -> dict:
     """The frozen extractor that ``build_agent`` draws for PPO seed ``seed``."""
-    k_enc = jax.random.split(jax.random.key(seed), 3)[0]
-    return run.agent.method.init(k_enc, obs_shape)
+    return run.agent.method.init(T.agent_keys(seed)[0], obs_shape)
 
 
 def study(cfg: C.TrainConfig, n_frames: int, taus, log=print) -> dict:

@@ -333,25 +333,10 @@ def _split_argv(argv: list[str]) -> tuple[list[str], list[str]]:
 
 
 def parse_sweep(argv: list[str]) -> tuple[SweepConfig, list[str]]:
-    import tyro
-
-    from experiments.train import _one_line_tyro_error
+    from experiments.train import cli
 
     own, train_args = _split_argv(argv)
-    if any(a in ("-h", "--help") for a in own):
-        tyro.cli(SweepConfig, args=own, description=__doc__)
-    import contextlib
-    import io
-
-    err = io.StringIO()
-    try:
-        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(err):
-            cfg = tyro.cli(SweepConfig, args=own)
-    except SystemExit as exc:
-        if exc.code:
-            raise C.ConfigError(_one_line_tyro_error(err.getvalue())) from None
-        raise
-    return cfg, train_args
+    return cli(SweepConfig, own, __doc__), train_args
 
 
 def main(argv: list[str] | None = None) -> int:

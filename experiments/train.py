@@ -44,23 +44,28 @@ def _method_of(argv: list[str]) -> str:
 
 def parse(argv: list[str], description: str | None = None) -> C.TrainConfig:
     """argv -> a validated config. The defaults depend on --method (see ``C.defaults``)."""
-    import tyro
 
     method = _method_of(argv)
     if method not in C.METHODS:
         raise C.ConfigError(f"unknown METHOD {method!r}; valid: {', '.join(C.METHODS)}")
-    base = C.defaults(method)
+    cfg = cli(C.TrainConfig, argv, description or __doc__, default=C.defaults(method))
+    return C.validate(cfg)
+
+
+def cli(cls, argv: list[str], description: str, default=None):
+    """``tyro.cli`` whose errors are one-line ConfigErrors; ``--help`` prints and exits."""
+    import tyro
+
     if any(a in ("-h", "--help") for a in argv):
-        return tyro.cli(C.TrainConfig, args=argv, default=base, description=description or __doc__)
+        return tyro.cli(cls, args=argv, default=default, description=description)
     err = io.StringIO()
     try:
         with contextlib.redirect_stderr(err), contextlib.redirect_stdout(err):
-            cfg = tyro.cli(C.TrainConfig, args=argv, default=base)
+            return tyro.cli(cls, args=argv, default=default)
     except SystemExit as exc:
         if exc.code:
             raise C.ConfigError(_one_line_tyro_error(err.getvalue())) from None
         raise
-    return C.validate(cfg)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -66,16 +66,13 @@ MAX_STEPS = 24 if SMALL else 300
 actor = run.agent.learner.networks.actor
 
 
-def heads_input(frames):
-    x = run.agent.method.features(run.fixed, jnp.asarray(frames))
-    return run.agent.learner.embed(run.state, x)
-
-
 frames, outputs = [], []
 with VectorEnv(cfg.env, 1, 0, seed=[cfg.seed, 1, 6], env_kwargs=C.env_kwargs(cfg)) as venv:
     obs = venv.reset()
     for _ in range(MAX_STEPS):
-        out = np.asarray(actor.apply(run.state.actor_params, heads_input(obs)))[0]
+        out = np.asarray(
+            actor.apply(run.state.actor_params, run.agent.heads_input(run.state, run.fixed, obs))
+        )[0]
         frames.append(obs[0])
         outputs.append(out)
         obs, _, term, trunc, _ = venv.step(

@@ -79,6 +79,7 @@ class Agent(NamedTuple):
       policy_step: ``(state, fixed, frames, key, step) -> (action, log_prob, value, inputs)``.
       value_of: ``(state, fixed, frames) -> value``.
       greedy_step: ``(state, fixed, frames) -> action``.
+      heads_input: ``(state, fixed, frames) -> f32[B, F]``, what the heads read (the studies).
     """
 
     method: methods.Method
@@ -90,6 +91,13 @@ class Agent(NamedTuple):
     policy_step: Callable
     value_of: Callable
     greedy_step: Callable
+    heads_input: Callable
+
+
+def agent_keys(seed: int) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The extractor's, the heads' init and the loop key of PPO seed ``seed``."""
+    k_enc, k_init, k_loop = jax.random.split(jax.random.key(seed), 3)
+    return k_enc, k_init, k_loop
 
 
 def build_agent(cfg: C.TrainConfig, obs_shape, action_space) -> Agent:
@@ -98,7 +106,7 @@ def build_agent(cfg: C.TrainConfig, obs_shape, action_space) -> Agent:
     learner = ppo.make_learner(
         cfg.ppo, spec, C.num_updates(cfg), trunk=method.trunk, aux_coef=method.aux_coef
     )
-    k_enc, k_init, k_loop = jax.random.split(jax.random.key(cfg.seed), 3)
+    k_enc, k_init, k_loop = agent_keys(cfg.seed)
     fixed = method.init(k_enc, obs_shape)
     inputs = methods.input_spec(method, fixed, obs_shape)
     state = learner.init(k_init, inputs.shape, inputs.dtype)
@@ -117,7 +125,22 @@ def build_agent(cfg: C.TrainConfig, obs_shape, action_space) -> Agent:
     def greedy_step(state, fixed, frames):
         return learner.act_greedy(state, method.features(fixed, frames))
 
-    return Agent(method, learner, fixed, state, k_loop, inputs, policy_step, value_of, greedy_step)
+    @jax.jit
+    def heads_input(state, fixed, frames):
+        return learner.embed(state, method.features(fixed, frames))
+
+    return Agent(
+        method,
+        learner,
+        fixed,
+        state,
+        k_loop,
+        inputs,
+        policy_step,
+        value_of,
+        greedy_step,
+        heads_input,
+    )
 
 
 def trainable_params(state: ppo.TrainState) -> dict[str, int]:
@@ -271,13 +294,16 @@ def _refuse_other_config(cfg: C.TrainConfig, path: Path) -> list[str]:
     return diffs
 
 
+def _eval_json(path: Path) -> dict | None:
+    f = path / "eval.json"
+    return json.loads(f.read_text()) if f.exists() else None
+
+
 def finished(cfg: C.TrainConfig) -> dict | None:
     """``cfg``'s eval.json if its run directory holds this config trained and evaluated, else
     None (nothing there yet, or a run to resume). A different config raises ConfigError."""
     path = rundir.run_path(cfg)
-    if _refuse_other_config(cfg, path) or not (path / "eval.json").exists():
-        return None
-    return json.loads((path / "eval.json").read_text())
+    return None if _refuse_other_config(cfg, path) else _eval_json(path)
 
 
 def train(cfg: C.TrainConfig, log=print, progress: bool | None = None) -> Outcome:
@@ -287,7 +313,7 @@ def train(cfg: C.TrainConfig, log=print, progress: bool | None = None) -> Outcom
     if _refuse_other_config(cfg, path):
         log(f"--overwrite: removing {path}")
         shutil.rmtree(path)
-    elif (ev := finished(cfg)) is not None:
+    elif (ev := _eval_json(path)) is not None:
         log(f"{path} is already trained and evaluated; not retraining.")
         if ev.get("episodes"):
             log(f"eval: {_format_eval(ev)}")
@@ -367,9 +393,10 @@ def load_trained(cfg: C.TrainConfig) -> Trained:
     unfinished run is a ConfigError."""
     cfg = C.validate(cfg)
     path = rundir.run_path(cfg)
-    if rundir.read_config(path) is None:
+    saved = rundir.read_config(path)
+    if saved is None:
         raise C.ConfigError(f"no run in {path}; train it first with experiments.train")
-    diffs = C.differences(rundir.read_config(path), C.to_dict(cfg))
+    diffs = C.differences(saved, C.to_dict(cfg))
     if diffs:
         raise C.ConfigError(f"{path} holds a different config ({'; '.join(diffs)})")
     if cfg.method == "random":
