@@ -18,7 +18,7 @@ ENVS          ?= $(ENV)
 METHODS       ?= $(METHOD)
 SEEDS         ?= $(SEED)
 
-.PHONY: install test exp sweep tables bench bench-peers tensorboard lab lint format notebooks lock clean
+.PHONY: install test exp sweep tables bench bench-peers install-gpu tensorboard lab lint format notebooks lock clean
 
 install: $(STAMP)
 
@@ -35,6 +35,11 @@ $(PEERS): $(STAMP)
 
 bench-peers: $(PEERS)
 	$(PY) -m experiments.bench_peers
+
+# jax's CUDA plugin, on a machine with an NVIDIA GPU and driver (jax then runs there by itself).
+install-gpu: $(STAMP)
+	$(PY) -m pip install -q -c constraints.txt -e ".[dev,sweep,gpu]"
+	$(PY) -c "import jax; print('jax devices:', jax.devices())"
 
 # The front ends (TensorBoard, JupyterLab): an extra that only these two targets install.
 $(VIZ): $(STAMP)
