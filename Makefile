@@ -17,6 +17,7 @@ RUNS          ?= runs
 ENVS          ?= $(ENV)
 METHODS       ?= $(METHOD)
 SEEDS         ?= $(SEED)
+CPUS_PER_CELL ?= 2
 
 .PHONY: install test exp sweep tables bench bench-peers install-gpu tensorboard lab lint format notebooks lock clean
 
@@ -62,7 +63,8 @@ exp: $(STAMP)
 # A grid of runs on Ray (a local cluster, or RAY_ADDRESS's); TRAIN_ARGS go to every cell.
 sweep: $(STAMP)
 	$(PY) -m experiments.sweep --envs $(ENVS) --methods $(METHODS) --seeds $(SEEDS) \
-	    --steps $(STEPS) --eval-episodes $(EVAL_EPISODES) --runs $(RUNS) -- $(TRAIN_ARGS)
+	    --steps $(STEPS) --eval-episodes $(EVAL_EPISODES) --runs $(RUNS) \
+	    --cpus-per-cell $(CPUS_PER_CELL) -- $(TRAIN_ARGS)
 
 # The paper's tables and figures from the run directories under results/ (and TABLE_ROOTS).
 tables: $(STAMP)
