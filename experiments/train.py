@@ -44,7 +44,6 @@ def _method_of(argv: list[str]) -> str:
 
 def parse(argv: list[str], description: str | None = None) -> C.TrainConfig:
     """argv -> a validated config. The defaults depend on --method (see ``C.defaults``)."""
-
     method = _method_of(argv)
     if method not in C.METHODS:
         raise C.ConfigError(f"unknown METHOD {method!r}; valid: {', '.join(C.METHODS)}")
