@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import datetime
 import json
-import os
 import platform
 import subprocess
 import time
@@ -71,13 +70,9 @@ def git_commit() -> str:
 
 def machine() -> dict:
     return {
-        "platform": platform.platform(),
+        **rundir.machine(),
         "processor": platform.processor() or platform.machine(),
-        "cpu": rundir.cpu_model(),
-        "cpu_count": os.cpu_count(),
-        "jax_backend": jax.default_backend(),
         "jax_devices": [str(d) for d in jax.devices()],
-        "jax_version": jax.__version__,
     }
 
 

@@ -42,6 +42,7 @@ def main(
         "command": " ".join([f"python -m experiments.study_{name}", *argv]),
         "commit": rundir._git_commit(),
         "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "machine": rundir.machine(),
         "study": name,
         **record,
     }

@@ -15,6 +15,7 @@ from experiments import study_sizes as SZ
 from experiments import study_sparsity as SP
 from experiments.train import parse
 from tests.test_train import SMALL, _quiet
+from vrbfn_jax import rundir
 from vrbfn_jax import train as T
 
 
@@ -46,6 +47,7 @@ def test_sparsity_study_on_a_trained_run(trained, capsys):
     assert rec["pruned"][0]["inactive"] == 0
     assert rec["pruned"][0]["eval"] | {"wall_s": 0} == out.eval | {"wall_s": 0}
     assert "commit" in rec and rec["command"].startswith("python -m experiments.study_sparsity")
+    assert rec["machine"]["cpu"] == rundir.cpu_model()  # studies name the CPU they ran on
 
     # Pruning cuts exactly the dead inputs' rows from both heads.
     run = T.load_trained(parse(args))

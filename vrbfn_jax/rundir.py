@@ -68,18 +68,23 @@ def cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
+def machine() -> dict:
+    """What a result was made on: the CPU model, its cores, and jax's backend."""
+    return {
+        "platform": platform.platform(),
+        "cpu": cpu_model(),
+        "cpu_count": os.cpu_count(),
+        "jax_backend": jax.default_backend(),
+        "jax_version": jax.__version__,
+    }
+
+
 def write_config(path: Path, cfg: C.TrainConfig) -> None:
     record = {
         "config": C.to_dict(cfg),
         "version": __version__,
         "commit": _git_commit(),
-        "machine": {
-            "platform": platform.platform(),
-            "cpu": cpu_model(),
-            "cpu_count": os.cpu_count(),
-            "jax_backend": jax.default_backend(),
-            "jax_version": jax.__version__,
-        },
+        "machine": machine(),
     }
     path.mkdir(parents=True, exist_ok=True)
     (path / "config.json").write_text(json.dumps(record, indent=2) + "\n")
