@@ -4,7 +4,8 @@ The bare loop (ViZDoom's engine with the env's settings, ``doom.new_game``, and 
 in the same number of processes, no resize) is the physical limit of this machine; it is timed
 in the same run.
 ViZDoom envs are also timed in-process (``num_workers=0``, stepped from threads), as the trainer
-runs them.
+runs them: with the threads and their engines pinned to the CPUs (the default) and unpinned (the
+mode before issue 11), alternated.
 The PyBullet envs are timed with the layered renderer (``fast_render``, the default) and with
 the physics client drawn directly, alternated in the same run, and one env's step is split into
 rendering and the rest.
@@ -46,8 +47,8 @@ def _single(name, steps):
     return steps / dt
 
 
-def _vector(name, steps, n, workers):
-    with VectorEnv(name, n, num_workers=workers, seed=0) as venv:
+def _vector(name, steps, n, workers, pin=True):
+    with VectorEnv(name, n, num_workers=workers, seed=0, pin=pin) as venv:
         venv.reset()
         rng = np.random.default_rng(0)
         n_act = venv.single_action_space.n
@@ -220,8 +221,14 @@ def main(argv=None):
             "vector": _vector(name, steps, args.envs, args.workers),
         }
         if name in SCENARIOS:
-            # What the trainer uses for ViZDoom: in-process, stepped at once from threads.
-            row["in_process"] = _vector(name, steps, args.envs, 0)
+            # What the trainer uses for ViZDoom: in-process, stepped at once from threads, each
+            # thread pinned with its engines to a CPU; against the unpinned mode, alternated.
+            runs = {True: [], False: []}
+            for pin in (True, False, True, False):
+                runs[pin].append(_vector(name, steps, args.envs, 0, pin=pin))
+            row["in_process"] = float(np.mean(runs[True]))
+            row["in_process_unpinned"] = float(np.mean(runs[False]))
+            row["pinned_to_unpinned"] = row["in_process"] / row["in_process_unpinned"]
             row["bare"] = _bare(name, steps, args.envs, args.workers)
             row["vector_to_bare"] = row["vector"] / row["bare"]
             row["in_process_to_bare"] = row["in_process"] / row["bare"]
@@ -246,13 +253,14 @@ def main(argv=None):
         f"env-steps/s, random actions; vector = {args.envs} envs in {args.workers} workers, "
         f"in-process = {args.envs} envs stepped from threads in this process"
     )
-    head = f"  {'env':<7}{'single':>9}{'vector':>9}{'in-proc':>9}{'bare':>9}"
-    print(head + f"{'vec/bare':>10}{'in-proc/bare':>14}")
+    head = f"  {'env':<7}{'single':>9}{'vector':>9}{'in-proc':>9}{'unpinned':>9}{'bare':>9}"
+    print(head + f"{'vec/bare':>10}{'in-proc/bare':>14}{'pinned/unpinned':>17}")
     for name, r in rows.items():
         line = f"  {name:<7}{r['single']:>9.0f}{r['vector']:>9.0f}"
         if "bare" in r:
-            line += f"{r['in_process']:>9.0f}{r['bare']:>9.0f}"
+            line += f"{r['in_process']:>9.0f}{r['in_process_unpinned']:>9.0f}{r['bare']:>9.0f}"
             line += f"{r['vector_to_bare']:>10.2f}{r['in_process_to_bare']:>14.2f}"
+            line += f"{r['pinned_to_unpinned']:>17.2f}"
         print(line)
     for name in ("loc", "reach"):
         r = rows[name]

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 import vrbfn_jax.envs as envs
+from vrbfn_jax.envs import reaper, vector
 from vrbfn_jax.envs.vector import VectorEnv
 
 ACTIONS = {"dtc": 4, "hgs": 4, "mwh": 6, "loc": 9, "reach": 25}
@@ -135,14 +136,17 @@ def test_render_hud_draws_the_status_bar():
         envs.make("hgs", render_hud="yes")
 
 
-@pytest.mark.parametrize(("workers", "threads"), [(0, False), (0, True), (2, False), (2, True)])
-def test_vector_env_matches_single_envs(workers, threads):
-    """Stepped in order or at once from threads, in this process or in workers: the same
-    episodes as single envs with the same seeds, step for step."""
+@pytest.mark.parametrize(
+    ("workers", "threads", "pin"),
+    [(0, False, True), (0, True, True), (0, True, False), (2, False, True), (2, True, True)],
+)
+def test_vector_env_matches_single_envs(workers, threads, pin):
+    """Stepped in order or at once from threads (pinned to CPUs or not), in this process or in
+    workers: the same episodes as single envs with the same seeds, step for step."""
     n, steps = 4, 150
     rng = np.random.default_rng(0)
     actions = rng.integers(0, 4, (steps, n))
-    with VectorEnv("hgs", n, num_workers=workers, seed=7, threads=threads) as venv:
+    with VectorEnv("hgs", n, num_workers=workers, seed=7, threads=threads, pin=pin) as venv:
         assert venv.threads is threads
         first = venv.reset()
         vec = [venv.step(a) for a in actions]
@@ -161,6 +165,37 @@ def test_vector_env_matches_single_envs(workers, threads):
             np.testing.assert_array_equal(v_obs[i], obs)
         env.close()
     assert any(v[2].any() for v in vec), "no episode ended: the test checks nothing at resets"
+
+
+def test_share_splits_cpus_in_contiguous_parts():
+    assert [vector._share([0, 1], i, 2) for i in range(2)] == [[0], [1]]
+    assert [vector._share([0, 1, 2, 3], i, 2) for i in range(2)] == [[0, 1], [2, 3]]
+    assert [vector._share([0, 1], i, 4) for i in range(4)] == [[0], [0], [1], [1]]
+    assert [vector._share([5], i, 3) for i in range(3)] == [[5], [5], [5]]
+
+
+@pytest.mark.parametrize("one_cpu", [False, True])
+def test_threaded_envs_run_pinned_with_their_engines(one_cpu):
+    """Threaded stepping shares the allowed CPUs out among the envs: each engine runs on one
+    CPU, and the engines are spread over all of them (or all on one, in a process allowed one).
+    The CPU mask of the calling thread is what it was."""
+    before = os.sched_getaffinity(0)
+    allowed = {min(before)} if one_cpu else before
+    os.sched_setaffinity(0, allowed)
+    try:
+        old = set(reaper.children("vizdoom"))
+        with VectorEnv("hgs", 4, seed=0, threads=True) as venv:
+            venv.reset()
+            venv.step(np.zeros(4, np.int64))
+            assert os.sched_getaffinity(0) == allowed
+            engines = [p for p in reaper.children("vizdoom") if p not in old]
+            cpus = [frozenset(os.sched_getaffinity(p)) for p in engines]
+            assert len(engines) == 4 and all(len(c) == 1 for c in cpus)
+            used = set().union(*cpus)
+            assert used <= allowed and len(used) == min(len(allowed), 4)
+            assert sorted(venv._block.cpus) == venv._block.cpus  # contiguous groups
+    finally:
+        os.sched_setaffinity(0, before)
 
 
 def test_simulators_survive_a_terminal_ctrl_c():

@@ -12,9 +12,11 @@ that dies is restarted; the episode in flight is reported as truncated, with a w
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
 import os
 import tempfile
+import threading
 import traceback
 import warnings
 from multiprocessing import shared_memory
@@ -35,30 +37,76 @@ def _env_seeds(seed, n: int) -> list[int]:
     return [int(s) for s in np.random.SeedSequence(seed).generate_state(n)]
 
 
+def _share(cpus: list[int], i: int, n: int) -> list[int]:
+    """Part i of n of ``cpus``, in contiguous shares (one CPU each when n > len(cpus))."""
+    k = len(cpus)
+    return cpus[i * k // n : max((i + 1) * k // n, i * k // n + 1)]
+
+
+def _pin(cpu: int | None) -> None:
+    if cpu is not None:
+        os.sched_setaffinity(threading.get_native_id(), {cpu})
+
+
+@contextlib.contextmanager
+def _on_cpu(cpu: int | None):
+    """Runs the block with the calling thread on ``cpu`` (None: anywhere). A simulator started
+    in it inherits the CPU: ViZDoom's engine is a child process of the thread that starts it."""
+    if cpu is None:
+        yield
+        return
+    tid = threading.get_native_id()
+    before = os.sched_getaffinity(tid)
+    _pin(cpu)
+    try:
+        yield
+    finally:
+        os.sched_setaffinity(tid, before)
+
+
 class _Block:
     """The envs of one worker. Used in-process too (``num_workers=0``).
 
-    With ``threads``, the envs step at once on a thread pool. ViZDoom runs each game in an engine
-    process of its own and waits for it without the GIL, so one worker keeps several engines busy
-    instead of waking them one after another.
+    With ``threads``, the envs step at once: the allowed CPUs are shared out among the envs in
+    contiguous groups, and each group steps in order on a thread of its own, pinned with its
+    engines to its CPU. ViZDoom runs each game in an engine process and waits for it without the
+    GIL, so the groups run at once. Pinning is for speed: on this project's 2-core VMs a step
+    handed to an engine on the other CPU waits on a cross-CPU wake-up, and 8 engines stepped from
+    8 unpinned threads ran at a third of the bare engine (``results/README.md``, issue 11).
+    ``pin=False`` gives that unpinned mode (one thread per env), for benchmarks. Results depend on
+    neither: each env is stepped by one thread, in order.
     """
 
-    def __init__(self, name, kwargs, seeds, obs_view, final_view, threads=False):
+    def __init__(self, name, kwargs, seeds, obs_view, final_view, threads=False, pin=True):
         self.name, self.kwargs, self.seeds = name, kwargs, list(seeds)
         self.obs, self.final = obs_view, final_view
         self.envs = [_make(name, kwargs) for _ in seeds]
         self.rebuilds = 0
-        self._pool = None
+        self._pools, self.cpus = None, [None] * len(self.envs)
         if threads and len(self.envs) > 1:
             from concurrent.futures import ThreadPoolExecutor
 
-            self._pool = ThreadPoolExecutor(len(self.envs), thread_name_prefix="env")
+            allowed = sorted(os.sched_getaffinity(0))
+            n_groups = min(len(allowed), len(self.envs)) if pin else len(self.envs)
+            self._groups = [
+                range(g * len(self.envs) // n_groups, (g + 1) * len(self.envs) // n_groups)
+                for g in range(n_groups)
+            ]
+            cpus = [_share(allowed, g, n_groups)[0] if pin else None for g in range(n_groups)]
+            self.cpus = [cpus[g] for g, group in enumerate(self._groups) for _ in group]
+            self._pools = [
+                ThreadPoolExecutor(
+                    1, thread_name_prefix=f"envs{g}", initializer=_pin, initargs=(c,)
+                )
+                for g, c in enumerate(cpus)
+            ]
 
     def reset(self, seeds=None):
         if seeds is not None:
             self.seeds = list(seeds)
         for i, (env, s) in enumerate(zip(self.envs, self.seeds, strict=True)):
-            self.obs[i], _ = env.reset(seed=s)
+            with _on_cpu(self.cpus[i]):  # the first reset starts the engine
+                self.obs[i], _ = env.reset(seed=s)
 
     def _rebuild(self, i, err):
         try:
@@ -69,7 +117,8 @@ class _Block:
         self.envs[i] = _make(self.name, self.kwargs)
         # A fresh seed, derived from the original one, so a rebuilt env doesn't replay episodes.
         seed = _env_seeds(self.seeds[i] + self.rebuilds, 1)[0]
-        self.obs[i], _ = self.envs[i].reset(seed=seed)
+        with _on_cpu(self.cpus[i]):
+            self.obs[i], _ = self.envs[i].reset(seed=seed)
         return f"env {i}: simulator died ({type(err).__name__}: {err}); rebuilt"
 
     def _step_one(self, i, a):
@@ -94,19 +143,20 @@ class _Block:
         k = len(self.envs)
         if len(actions) != k:
             raise ValueError(f"expected {k} actions, got {len(actions)}")
-        if self._pool is None:
+        if self._pools is None:
             return list(actions)
-        return [self._pool.submit(self._step_one, i, a) for i, a in enumerate(actions)]
+        run = lambda group: [self._step_one(i, actions[i]) for i in group]
+        return [pool.submit(run, g) for pool, g in zip(self._pools, self._groups, strict=True)]
 
     def step(self, actions):
         return self.finish(self.start(actions))
 
     def finish(self, started):
         k = len(self.envs)
-        if self._pool is None:
+        if self._pools is None:
             results = [self._step_one(i, a) for i, a in enumerate(started)]
-        else:
-            results = [f.result() for f in started]
+        else:  # the groups are contiguous: this is env order
+            results = [r for f in started for r in f.result()]
         reward, native = np.zeros(k, np.float32), np.zeros(k, np.float32)
         term, trunc = np.zeros(k, bool), np.zeros(k, bool)
         episodes, errors = [], []
@@ -122,16 +172,18 @@ class _Block:
         return reward, native, term, trunc, episodes, errors
 
     def close(self):
-        if self._pool is not None:
-            self._pool.shutdown(wait=True)
+        for pool in self._pools or ():
+            pool.shutdown(wait=True)
         for env in self.envs:
             env.close()
 
 
-def _worker(conn, shm_name, shape, lo, hi, name, kwargs, seeds, threads):
+def _worker(conn, shm_name, shape, lo, hi, name, kwargs, seeds, threads, cpus):
     # A session of its own: a Ctrl-C at the terminal goes to the trainer, which saves and stops
     # the workers itself, not to the workers and their simulators.
     os.setsid()
+    if cpus:  # its share of the CPUs, which its engines inherit (see _Block on why)
+        os.sched_setaffinity(0, cpus)
     # A private working directory: ViZDoom writes _vizdoom.ini and _vizdoom/ into it, and
     # workers creating the same folder at once race (seen: "Failed to create ./_vizdoom/").
     workdir = tempfile.TemporaryDirectory(prefix="vrbfn_worker_")
@@ -140,7 +192,7 @@ def _worker(conn, shm_name, shape, lo, hi, name, kwargs, seeds, threads):
     buf = block = None
     try:
         buf = np.ndarray((2, *shape), np.uint8, buffer=shm.buf)
-        block = _Block(name, kwargs, seeds, buf[0, lo:hi], buf[1, lo:hi], threads)
+        block = _Block(name, kwargs, seeds, buf[0, lo:hi], buf[1, lo:hi], threads, pin=bool(cpus))
         conn.send(("ok", None))
         while True:
             cmd, arg = conn.recv()
@@ -179,6 +231,9 @@ class VectorEnv:
       env_kwargs: keyword arguments for ``gymnasium.make`` (``obs_size``, ``frame_skip``, ...).
       threads: step each worker's envs at once on threads; by default on for the ViZDoom tasks
         (``envs.THREADED``), whose engines run outside the GIL. Results do not depend on it.
+      pin: share the allowed CPUs out among the workers, or among the threads and their engines
+        (see ``_Block``): faster on small machines. ``False`` leaves the scheduler to place them
+        (the mode before issue 11, kept for ``bench_envs``). Results do not depend on it.
 
     ``step(actions)`` returns ``(obs, reward, terminated, truncated, info)`` with ``obs``
     uint8[N, H, W, 3] (the next step's start frames), float32[N] rewards, bool[N] flags, and
@@ -195,6 +250,7 @@ class VectorEnv:
         env_kwargs=None,
         start_method="forkserver",
         threads=None,
+        pin=True,
     ):
         import vrbfn_jax.envs as envs
 
@@ -206,6 +262,7 @@ class VectorEnv:
         self.name, self.kwargs = name, dict(env_kwargs or {})
         self.num_envs, self.num_workers = num_envs, num_workers
         self.threads = envs.short_name(name) in envs.THREADED if threads is None else bool(threads)
+        self.pin = bool(pin)
         probe = _make(name, self.kwargs)
         self.single_observation_space = probe.observation_space
         self.single_action_space = probe.action_space
@@ -219,7 +276,7 @@ class VectorEnv:
             self._shm = None
             self._buf = np.zeros((2, *self.obs_shape), np.uint8)
             self._block = _Block(
-                name, self.kwargs, self.seeds, self._buf[0], self._buf[1], self.threads
+                name, self.kwargs, self.seeds, self._buf[0], self._buf[1], self.threads, self.pin
             )
             return
         self._ctx = mp.get_context(start_method)
@@ -249,6 +306,7 @@ class VectorEnv:
                 self.kwargs,
                 seeds,
                 self.threads,
+                _share(sorted(os.sched_getaffinity(0)), w, self.num_workers) if self.pin else [],
             ),
             daemon=True,
         )
