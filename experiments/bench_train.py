@@ -1,7 +1,8 @@
 """Benchmark of the whole training pipeline on hgs: end-to-end env-steps/s and where time goes.
 
 Runs ``vrbfn_jax.train`` for a fixed number of steps (no evaluation) in scratch run directories,
-in the trainer's default mode and with 2 worker processes, alternated. From the metrics it
+in the trainer's default mode, with the env threads unpinned (``--no-pin-cpus``, the mode before
+issue 11) and with 2 worker processes, alternated. From the metrics it
 reports simulation, acting (of which extraction, timed apart on the same batch size) and
 learning. The bare-engine throughput (a ``DoomGame`` loop with the same settings, one process
 per core) is measured in the same run as the baseline. Writes ``results/bench_train.json``.
@@ -76,7 +77,11 @@ def main(argv=None):
     )
     # The trainer's default (ViZDoom: envs stepped from threads in this process) against worker
     # processes, alternated in the same run: this machine's speed drifts by +-20% over minutes.
-    modes = {"default": cfg, "workers": dataclasses.replace(cfg, num_workers=BARE_PROCESSES)}
+    modes = {
+        "default": cfg,
+        "unpinned": dataclasses.replace(cfg, pin_cpus=False),
+        "workers": dataclasses.replace(cfg, num_workers=BARE_PROCESSES),
+    }
     timed = {m: [] for m in modes}
     for _ in range(args.rounds):
         for mode, mcfg in modes.items():
@@ -101,6 +106,8 @@ def main(argv=None):
     bare = bench_envs._bare(cfg.env, 8000, cfg.num_envs, BARE_PROCESSES)
     sps = steps_timed / loop_s
     sps_workers = res["workers"]["steps"] / res["workers"]["loop_s"]
+    sps_unpinned = res["unpinned"]["steps"] / res["unpinned"]["loop_s"]
+    share = lambda r, k: round(r[k] / r["loop_s"], 3)
     figures = {
         "settings": {
             "env": cfg.env,
@@ -114,6 +121,13 @@ def main(argv=None):
         "end_to_end_steps_per_s": round(sps, 1),
         "with_2_workers_steps_per_s": round(sps_workers, 1),
         "default_to_2_workers": round(sps / sps_workers, 3),
+        "unpinned_steps_per_s": round(sps_unpinned, 1),
+        "default_to_unpinned": round(sps / sps_unpinned, 3),
+        "unpinned_time_share": {
+            "simulation": share(res["unpinned"], "sim"),
+            "acting": share(res["unpinned"], "act"),
+            "learning": share(res["unpinned"], "learn"),
+        },
         "whole_run_wall_s": round(wall, 1),
         "time_share": {
             "simulation": round(t_sim / loop_s, 3),
@@ -123,16 +137,20 @@ def main(argv=None):
         },
         "bare_engine_steps_per_s": round(bare, 1),
         "ratio_to_bare_engine": round(sps / bare, 3),
-        "target": ">= 2000 env-steps/s end to end",
+        "target": "issue 11: ratio_to_bare_engine >= 0.30",
     }
     print(
         f"training pipeline on {cfg.env}, {cfg.num_envs} envs, {C.num_workers(cfg)} workers "
         f"(0: stepped from threads in the trainer), {args.rounds} x {args.steps:,} steps"
     )
-    print(f"  end to end        {sps:8.0f} env-steps/s  (target >= 2000)")
+    print(f"  end to end        {sps:8.0f} env-steps/s")
     print(
         f"  with 2 workers    {sps_workers:8.0f} env-steps/s  "
         f"(default / workers = {figures['default_to_2_workers']})"
+    )
+    print(
+        f"  unpinned          {sps_unpinned:8.0f} env-steps/s  "
+        f"(default / unpinned = {figures['default_to_unpinned']})"
     )
     print(f"  bare engine       {bare:8.0f} env-steps/s  (ratio {figures['ratio_to_bare_engine']})")
     for k, v in figures["time_share"].items():

@@ -155,6 +155,14 @@ def test_config_mismatch_refused_unless_overwrite(tmp_path):
     assert rundir.read_config(out.path)["rollout_steps"] == 64
 
 
+def test_how_envs_are_driven_is_not_compared():
+    """Worker processes and CPU pinning change speed, not results: a run made before
+    ``pin_cpus`` existed, or resumed with other settings, is the same run."""
+    saved = C.to_dict(C.TrainConfig())
+    del saved["pin_cpus"]
+    assert C.differences(saved, C.to_dict(C.TrainConfig(pin_cpus=False, num_workers=2))) == []
+
+
 def test_only_the_methods_own_section_is_compared():
     saved = C.to_dict(C.TrainConfig(method="vrbfn"))
     other_auto = C.TrainConfig(method="vrbfn", auto=C.AutoConfig(epochs=3, plateau=0.0))

@@ -113,6 +113,11 @@ class TrainConfig:
     ViZDoom tasks, whose engines are processes of their own that threads here step at once
     (faster than workers on 2 cores: no pipe round trip per step), and 2 for PyBullet, which
     computes under the GIL (one worker per core)."""
+    pin_cpus: bool = True
+    """Share the CPUs out among the env workers, or among the threads that step the ViZDoom
+    engines in this process, each pinned with its engines to its CPU: on 2-core machines this
+    saves the cross-CPU wake-ups that cost a third of the simulation time (issue 11). Results do
+    not depend on it; --no-pin-cpus leaves placement to the scheduler."""
     rollout_steps: int = 128
     """Steps per env between PPO updates (T); a batch is num_envs x rollout_steps."""
     obs_size: int = 64
@@ -239,7 +244,7 @@ def to_dict(cfg) -> dict:
 
 
 # Fields that change where a run lives or how it is driven, not what it computes.
-NOT_COMPARED = ("runs", "overwrite", "eval_episodes", "eval_policy", "num_workers")
+NOT_COMPARED = ("runs", "overwrite", "eval_episodes", "eval_policy", "num_workers", "pin_cpus")
 # Each method's own settings: another method's section does not change what a run computes, so a
 # run is not refused for it (a new auto.* default must not orphan every vrbfn run).
 SECTIONS = {"vrbfn": "vrbfn", "cnn": "cnn", "cnn_auto": "cnn", "cnn_rdm": "cnn"}

@@ -38,7 +38,14 @@ def summarise(episodes: list[dict], with_success: bool) -> dict:
 
 
 def run_episodes(
-    policy, env: str, seed: int, episodes: int, num_envs: int, num_workers: int, env_kwargs
+    policy,
+    env: str,
+    seed: int,
+    episodes: int,
+    num_envs: int,
+    num_workers: int,
+    env_kwargs,
+    pin: bool = True,
 ) -> list[dict]:
     """Runs ``episodes`` complete episodes with ``policy(frames uint8[N,...], t) -> actions[N]``.
 
@@ -50,7 +57,7 @@ def run_episodes(
     quota = [episodes // num_envs + (i < episodes % num_envs) for i in range(num_envs)]
     done: list[list[dict]] = [[] for _ in range(num_envs)]
     with VectorEnv(
-        env, num_envs, num_workers, seed=[seed, EVAL_BRANCH], env_kwargs=env_kwargs
+        env, num_envs, num_workers, seed=[seed, EVAL_BRANCH], env_kwargs=env_kwargs, pin=pin
     ) as venv:
         obs = venv.reset()
         t = 0

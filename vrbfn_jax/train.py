@@ -235,6 +235,7 @@ def _test_episodes(cfg: C.TrainConfig, policy, env_kwargs: dict | None = None) -
         cfg.num_envs,
         C.num_workers(cfg),
         C.env_kwargs(cfg) if env_kwargs is None else env_kwargs,
+        pin=cfg.pin_cpus,
     )
     return {
         "policy": cfg.eval_policy,
@@ -469,7 +470,12 @@ def _loop(
     log_every = max(1, total // 20)
 
     venv = VectorEnv(
-        cfg.env, n, C.num_workers(cfg), seed=_env_seed(cfg, start), env_kwargs=C.env_kwargs(cfg)
+        cfg.env,
+        n,
+        C.num_workers(cfg),
+        seed=_env_seed(cfg, start),
+        env_kwargs=C.env_kwargs(cfg),
+        pin=cfg.pin_cpus,
     )
     status = "finished"
 
