@@ -198,6 +198,15 @@ def test_threaded_envs_run_pinned_with_their_engines(one_cpu):
         os.sched_setaffinity(0, before)
 
 
+def test_without_cpu_affinity_the_envs_run_unpinned(monkeypatch):
+    """Where the OS has no affinity call (not Linux), pinning is off, silently."""
+    monkeypatch.setattr(vector, "_CAN_PIN", False)
+    with VectorEnv("hgs", 2, seed=0, threads=True) as venv:
+        assert not venv.pin and venv._block.cpus == [None, None]
+        venv.reset()
+        venv.step(np.zeros(2, np.int64))
+
+
 def test_simulators_survive_a_terminal_ctrl_c():
     """A Ctrl-C at the terminal reaches the engine processes too (they share the trainer's
     process group when envs step in-process); they ignore it, and the env steps on."""

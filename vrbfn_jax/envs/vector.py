@@ -24,6 +24,8 @@ from multiprocessing import shared_memory
 import numpy as np
 
 _REPLY_TIMEOUT_S = 120.0
+# CPU affinity is a Linux call; elsewhere the envs run unpinned.
+_CAN_PIN = hasattr(os, "sched_setaffinity")
 
 
 def _make(name: str, kwargs: dict):
@@ -78,6 +80,7 @@ class _Block:
     """
 
     def __init__(self, name, kwargs, seeds, obs_view, final_view, threads=False, pin=True):
+        pin = pin and _CAN_PIN
         self.name, self.kwargs, self.seeds = name, kwargs, list(seeds)
         self.obs, self.final = obs_view, final_view
         self.envs = [_make(name, kwargs) for _ in seeds]
@@ -86,7 +89,7 @@ class _Block:
         if threads and len(self.envs) > 1:
             from concurrent.futures import ThreadPoolExecutor
 
-            allowed = sorted(os.sched_getaffinity(0))
+            allowed = sorted(os.sched_getaffinity(0)) if pin else []
             n_groups = min(len(allowed), len(self.envs)) if pin else len(self.envs)
             self._groups = [
                 range(g * len(self.envs) // n_groups, (g + 1) * len(self.envs) // n_groups)
@@ -262,7 +265,7 @@ class VectorEnv:
         self.name, self.kwargs = name, dict(env_kwargs or {})
         self.num_envs, self.num_workers = num_envs, num_workers
         self.threads = envs.short_name(name) in envs.THREADED if threads is None else bool(threads)
-        self.pin = bool(pin)
+        self.pin = bool(pin) and _CAN_PIN
         probe = _make(name, self.kwargs)
         self.single_observation_space = probe.observation_space
         self.single_action_space = probe.action_space
