@@ -197,3 +197,26 @@ def test_study_tables_from_fixture_run_directories(tmp_path):
     assert {
         p.name: p.read_bytes() for p in out.rglob("*") if p.is_file()
     } == first  # the same files
+
+
+def test_every_study_runs_on_a_resnet_run(tmp_path, resnet_weights):
+    """The method with no committed run (its ImageNet weights cannot be fetched offline), on
+    random weights: each study writes its JSON, level 0 / the trained size / tau 0 give
+    eval.json's episodes, and Table 4 runs on the resized input (global pooling)."""
+    _, weights = resnet_weights
+    args = [*SMALL, "--runs", str(tmp_path / "runs"), "--method", "resnet"]
+    args += ["--resnet.weights", str(weights), "--steps", "128", "--eval-episodes", "1"]
+    out = T.train(parse(args), log=_quiet, progress=False)
+    same = lambda ev: ev | {"wall_s": 0} == out.eval | {"wall_s": 0}
+    assert SP.main([*args, "--", "--frames", "8", "--taus", "0", "0.3"]) == 0
+    rec = json.loads((out.path / "study_sparsity.json").read_text())
+    assert rec["inputs"] == 512 and same(rec["pruned"][0]["eval"])
+    assert SN.main([*args, "--", "--gaussian", "0.5", "--salt-pepper", "0.5"]) == 0
+    rec = json.loads((out.path / "study_noise.json").read_text())
+    assert same(rec["curves"]["gaussian"][0]["eval"])
+    assert SR.main([*args, "--", "--frames", "8"]) == 0
+    rec = json.loads((out.path / "study_resize.json").read_text())
+    assert same(rec["evals"]["160x120"]) and rec["feature_mse"] >= 0
+    assert SZ.main([*args, "--", "--sizes", "96"]) == 0
+    rec = json.loads((out.path / "study_sizes.json").read_text())
+    assert same(rec["sizes"][0]["eval"]) and rec["sizes"][1]["eval"]["episodes"] == 1
