@@ -68,6 +68,11 @@ def git_commit() -> str:
         return "unknown"
 
 
+# The commit whose code runs, taken when the benchmark starts (it imports this module), not when
+# it writes its result minutes later.
+_COMMIT_AT_START = git_commit()
+
+
 def machine() -> dict:
     return {
         **rundir.machine(),
@@ -81,7 +86,7 @@ def write_result(name: str, figures: dict, command: str, wall_s: float) -> Path:
     RESULTS.mkdir(exist_ok=True)
     record = {
         "command": command,
-        "commit": git_commit(),
+        "commit": _COMMIT_AT_START,
         "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "wall_s": round(wall_s, 2),
         "machine": machine(),

@@ -34,13 +34,15 @@ def main(
             args = own.parse_args(argv[i + 1 :])
         except (argparse.ArgumentError, SystemExit) as err:
             raise C.ConfigError(f"after --: {err}") from None
+        # The commit whose code runs: taken before a study of many minutes, not after it.
+        commit = rundir._git_commit()
         record = study(cfg, args, lambda m: print(m, flush=True))
     except C.ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     record = {
         "command": " ".join([f"python -m experiments.study_{name}", *argv]),
-        "commit": rundir._git_commit(),
+        "commit": commit,
         "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "machine": rundir.machine(),
         "study": name,
