@@ -235,7 +235,7 @@ def main(argv=None):
         else:
             row.update(_bullet_render(name, steps, args.envs, args.workers))
         rows[name] = {
-            k: round(v, 3 if k.endswith(("bare", "full", "_ms")) and "_" in k else 1)
+            k: round(v, 3 if k.endswith(("_to_bare", "_to_full", "_ms", "_to_unpinned")) else 1)
             for k, v in row.items()
         }
     figures = {
