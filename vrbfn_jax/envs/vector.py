@@ -75,12 +75,12 @@ class _Block:
     GIL, so the groups run at once. Pinning is for speed: on this project's 2-core VMs a step
     handed to an engine on the other CPU waits on a cross-CPU wake-up, and 8 engines stepped from
     8 unpinned threads ran at a third of the bare engine (``results/README.md``, issue 11).
-    ``pin=False`` gives that unpinned mode (one thread per env), for benchmarks. Results depend on
+    ``pin=False`` gives that unpinned mode (one thread per env), for benchmarks; ``VectorEnv``
+    turns ``pin`` off where the OS cannot pin. Results depend on
     neither: each env is stepped by one thread, in order.
     """
 
     def __init__(self, name, kwargs, seeds, obs_view, final_view, threads=False, pin=True):
-        pin = pin and _CAN_PIN
         self.name, self.kwargs, self.seeds = name, kwargs, list(seeds)
         self.obs, self.final = obs_view, final_view
         self.envs = [_make(name, kwargs) for _ in seeds]
@@ -89,13 +89,14 @@ class _Block:
         if threads and len(self.envs) > 1:
             from concurrent.futures import ThreadPoolExecutor
 
-            allowed = sorted(os.sched_getaffinity(0)) if pin else []
-            n_groups = min(len(allowed), len(self.envs)) if pin else len(self.envs)
+            n = len(self.envs)
+            # Unpinned: one group per env, on no CPU in particular.
+            allowed = sorted(os.sched_getaffinity(0)) if pin else [None] * n
+            n_groups = min(len(allowed), n)
             self._groups = [
-                range(g * len(self.envs) // n_groups, (g + 1) * len(self.envs) // n_groups)
-                for g in range(n_groups)
+                range(g * n // n_groups, (g + 1) * n // n_groups) for g in range(n_groups)
             ]
-            cpus = [_share(allowed, g, n_groups)[0] if pin else None for g in range(n_groups)]
+            cpus = [allowed[g * len(allowed) // n_groups] for g in range(n_groups)]
             self.cpus = [cpus[g] for g, group in enumerate(self._groups) for _ in group]
             self._pools = [
                 ThreadPoolExecutor(
