@@ -81,6 +81,7 @@ def main(argv=None):
         "default": cfg,
         "unpinned": dataclasses.replace(cfg, pin_cpus=False),
         "workers": dataclasses.replace(cfg, num_workers=BARE_PROCESSES),
+        "actors": dataclasses.replace(cfg, actors=BARE_PROCESSES),
     }
     timed = {m: [] for m in modes}
     for _ in range(args.rounds):

@@ -113,6 +113,14 @@ class TrainConfig:
     ViZDoom tasks, whose engines are processes of their own that threads here step at once
     (faster than workers on 2 cores: no pipe round trip per step), and 2 for PyBullet, which
     computes under the GIL (one worker per core)."""
+    actors: int = 0
+    """Where the policy acts. 0: in the trainer's process, on all num_envs frames at once, the
+    env threads or workers stepping between (the layout of every committed run). W > 0: in W
+    actor processes, each pinned to its share of the CPUs with num_envs/W envs and a JAX of its
+    own, acting and stepping for a whole rollout while the trainer waits to update (Sample
+    Factory's rollout workers; num_workers is then unused). 2 trains hgs x1.24 faster on the
+    2-core VMs (results/README.md). Same PPO, other floats: a run with W actors does not
+    reproduce one with 0 bit for bit, so W is compared on resume. W must divide num_envs."""
     pin_cpus: bool = True
     """Share the CPUs out among the env workers, or among the threads that step the ViZDoom
     engines in this process, each pinned with its engines to its CPU: on 2-core machines this
@@ -179,6 +187,8 @@ def validate(cfg: TrainConfig) -> TrainConfig:
             raise ConfigError(f"{name.upper()} must be > 0, got {getattr(cfg, name)}")
     if cfg.eval_episodes < 0:
         raise ConfigError(f"EVAL_EPISODES must be >= 0, got {cfg.eval_episodes}")
+    if cfg.actors < 0 or (cfg.actors and cfg.num_envs % cfg.actors):
+        raise ConfigError(f"actors={cfg.actors} must be 0 or divide num_envs={cfg.num_envs}")
     workers = num_workers(cfg)
     if workers < 0 or (workers and cfg.num_envs % workers):
         raise ConfigError(f"num_workers={workers} must be 0 or divide num_envs={cfg.num_envs}")
@@ -247,6 +257,9 @@ def to_dict(cfg) -> dict:
 NOT_COMPARED = ("runs", "overwrite", "eval_episodes", "eval_policy", "num_workers", "pin_cpus")
 # Each method's own settings: another method's section does not change what a run computes, so a
 # run is not refused for it (a new auto.* default must not orphan every vrbfn run).
+# Fields added since runs were first saved, with the value that a saved config without them
+# ran with: such a run is the same run, not a different config.
+ADDED = {"actors": 0}
 SECTIONS = {"vrbfn": "vrbfn", "cnn": "cnn", "cnn_auto": "cnn", "cnn_rdm": "cnn"}
 SECTIONS |= {"auto": "auto", "resnet": "resnet", "random": None}
 
@@ -261,7 +274,7 @@ def differences(saved: dict, current: dict, prefix: str = "") -> list[str]:
     for key in sorted(set(saved) | set(current)):
         if not prefix and (key in NOT_COMPARED or key in unused):
             continue
-        a, b = saved.get(key), current.get(key)
+        a, b = saved.get(key, ADDED.get(key) if not prefix else None), current.get(key)
         if isinstance(a, dict) and isinstance(b, dict):
             out += differences(a, b, f"{prefix}{key}.")
         elif a != b:

@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vrbfn_jax import bridge, evaluate, methods, ppo, rundir
+from vrbfn_jax import bridge, evaluate, methods, ppo, rollout, rundir
 from vrbfn_jax import config as C
 from vrbfn_jax import networks as nets
 from vrbfn_jax.envs.vector import VectorEnv
@@ -100,16 +100,15 @@ def agent_keys(seed: int) -> tuple[jax.Array, jax.Array, jax.Array]:
     return k_enc, k_init, k_loop
 
 
-def build_agent(cfg: C.TrainConfig, obs_shape, action_space) -> Agent:
-    method = methods.make_method(cfg)
+def _learner(cfg: C.TrainConfig, method: methods.Method, action_space) -> ppo.Learner:
     spec = nets.ActionSpec.of(action_space)
-    learner = ppo.make_learner(
+    return ppo.make_learner(
         cfg.ppo, spec, C.num_updates(cfg), trunk=method.trunk, aux_coef=method.aux_coef
     )
-    k_enc, k_init, k_loop = agent_keys(cfg.seed)
-    fixed = method.init(k_enc, obs_shape)
-    inputs = methods.input_spec(method, fixed, obs_shape)
-    state = learner.init(k_init, inputs.shape, inputs.dtype)
+
+
+def _acting(method: methods.Method, learner: ppo.Learner) -> tuple[Callable, Callable]:
+    """The jitted ``policy_step`` and ``value_of`` of :class:`Agent`."""
 
     @jax.jit
     def policy_step(state, fixed, frames, key, step):
@@ -120,6 +119,26 @@ def build_agent(cfg: C.TrainConfig, obs_shape, action_space) -> Agent:
     @jax.jit
     def value_of(state, fixed, frames):
         return learner.value(state, method.features(fixed, frames))
+
+    return policy_step, value_of
+
+
+def acting_steps(cfg: C.TrainConfig, fixed, obs_shape, action_space):
+    """What an actor process needs to act (``rollout.ActorActing``): ``(inputs, policy_step,
+    value_of)`` as in :class:`Agent`, without initialising the heads or the extractor."""
+    method = methods.make_method(cfg)
+    policy_step, value_of = _acting(method, _learner(cfg, method, action_space))
+    return methods.input_spec(method, fixed, obs_shape), policy_step, value_of
+
+
+def build_agent(cfg: C.TrainConfig, obs_shape, action_space) -> Agent:
+    method = methods.make_method(cfg)
+    learner = _learner(cfg, method, action_space)
+    k_enc, k_init, k_loop = agent_keys(cfg.seed)
+    fixed = method.init(k_enc, obs_shape)
+    inputs = methods.input_spec(method, fixed, obs_shape)
+    state = learner.init(k_init, inputs.shape, inputs.dtype)
+    policy_step, value_of = _acting(method, learner)
 
     @jax.jit
     def greedy_step(state, fixed, frames):
@@ -445,13 +464,11 @@ def _loop(
 ) -> tuple[str, ppo.TrainState]:
     """Updates from ``resume.update`` to the last. Returns the run's status and final state."""
     learner, fixed, k_loop = agent.learner, resume.fixed, resume.key
-    policy_step, value_of = agent.policy_step, agent.value_of
     state, start, meta = resume.state, resume.update, resume.meta
     total = C.num_updates(cfg)
     batch_steps = cfg.num_envs * cfg.rollout_steps
     n, t_len = cfg.num_envs, cfg.rollout_steps
     k_act, k_upd = jax.random.fold_in(k_loop, 0), jax.random.fold_in(k_loop, 1)
-    buf = bridge.RolloutBuffer(t_len, n, agent.inputs.shape, agent.inputs.dtype)
     episodes_total = int(meta["episodes"])
     restarts_before = int(meta["restarts"])
     metrics_log = rundir.MetricsLog(path, start)
@@ -469,14 +486,7 @@ def _loop(
         )
     log_every = max(1, total // 20)
 
-    venv = VectorEnv(
-        cfg.env,
-        n,
-        C.num_workers(cfg),
-        seed=_env_seed(cfg, start),
-        env_kwargs=C.env_kwargs(cfg),
-        pin=cfg.pin_cpus,
-    )
+    acting = None
     status = "finished"
 
     def save(update):
@@ -486,42 +496,21 @@ def _loop(
             {
                 "update": update,
                 "episodes": episodes_total,
-                "restarts": restarts_before + venv.restarts,
+                "restarts": restarts_before + acting.restarts,
             },
         )
 
     try:
         with _Interrupt() as interrupt:
-            obs = venv.reset()
+            acting = rollout.make(cfg, agent, fixed, k_act, _env_seed(cfg, start))
             for u in range(start, total):
                 t_row = time.perf_counter()
-                t_sim = t_act = 0.0
-                rets, natives, lengths = [], [], []
-                for t in range(t_len):
-                    step = u * t_len + t
-                    t0 = time.perf_counter()
-                    # One host transfer for the four outputs, not four synchronising ones.
-                    action, logp, value, feats = jax.device_get(
-                        policy_step(state, fixed, bridge.to_device(obs), k_act, np.int32(step))
-                    )
-                    t1 = time.perf_counter()
-                    next_obs, reward, term, trunc, info = venv.step(action)
-                    t2 = time.perf_counter()
-                    buf.add(t, feats, action, logp, value, reward, term, trunc)
-                    if trunc.any():
-                        buf.final_values[t] = np.asarray(
-                            value_of(state, fixed, bridge.to_device(info["final_obs"]))
-                        )
-                    for _, ep in info["episodes"]:
-                        rets.append(ep["return"])
-                        natives.append(ep["native_return"])
-                        lengths.append(ep["length"])
-                    obs = next_obs
-                    t_act += t1 - t0 + (time.perf_counter() - t2)
-                    t_sim += t2 - t1
+                got = acting.collect(state, u)
+                rets = [ep["return"] for ep in got.episodes]
+                natives = [ep["native_return"] for ep in got.episodes]
+                lengths = [ep["length"] for ep in got.episodes]
                 t0 = time.perf_counter()
-                batch = buf.finish(np.asarray(value_of(state, fixed, bridge.to_device(obs))))
-                new_state, m = learner.update(state, batch, jax.random.fold_in(k_upd, u))
+                new_state, m = learner.update(state, got.batch, jax.random.fold_in(k_upd, u))
                 m = jax.device_get(m)
                 t_learn = time.perf_counter() - t0
                 if m["nonfinite"]:
@@ -543,10 +532,10 @@ def _loop(
                     "length_mean": _mean(lengths),
                     **{k: float(v) for k, v in m.items()},
                     "steps_per_s": n * t_len / wall,
-                    "time_sim_s": t_sim,
-                    "time_act_s": t_act,
+                    "time_sim_s": got.time_sim_s,
+                    "time_act_s": got.time_act_s,
                     "time_learn_s": t_learn,
-                    "restarts": restarts_before + venv.restarts,
+                    "restarts": restarts_before + acting.restarts,
                 }
                 metrics_log.write(row)
                 if bar is not None:
@@ -565,7 +554,7 @@ def _loop(
                 if done % cfg.checkpoint_every == 0 or done == total:
                     save(done)
                     if done < total:
-                        obs = venv.reset(seed=_env_seed(cfg, done))
+                        acting.reset(_env_seed(cfg, done))
                 _inject_fault(done)
                 if interrupt.requested and done < total:
                     if ckpt.latest() != done:
@@ -579,5 +568,6 @@ def _loop(
         if bar is not None:
             bar.close()
         metrics_log.close()
-        venv.close()
+        if acting is not None:
+            acting.close()
     return status, state

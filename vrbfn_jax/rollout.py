@@ -1,0 +1,327 @@
+"""Rollout collection: where the policy acts on the envs, one rollout of T steps per update.
+
+Place in the data flow: envs -> **acting** -> rollout buffer -> ``ppo.update``. The trainer asks
+for one rollout per update, ``collect(state, update)``, and gets the device batch back. Two
+layouts behind that one call (:func:`make`):
+
+- :class:`HostActing` (``actors=0``, the default, and the layout of every committed run): one
+  jitted ``policy_step`` per env step here, on all N frames, then one vector-env step, whose
+  ViZDoom engines the env threads step at once. Acting and stepping take turns.
+- :class:`ActorActing` (``actors=W``): the layout of Sample Factory's rollout workers. W
+  processes, each pinned to its share of the CPUs with its N/W envs and a JAX of its own (whose
+  thread pool has that share), act and step their envs for the whole rollout; the trainer only
+  updates and sends the new params. On this project's 2-core VMs neither CPU then waits for the
+  other (``results/README.md``, issue 11). PPO is the same, but not the floats: XLA's products
+  on N/W frames round differently from the same rows of N frames. So a run depends on W (it is
+  compared on resume) and does not reproduce an ``actors=0`` run bit for bit.
+
+In both, step s of the run acts with a key from ``fold_in(k_act, s)`` (actor w: from
+``fold_in(fold_in(k_act, w), s)``), and the env seeds are those given, so a run is bit-identical
+on CPU for a given config, resumed or not.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import tempfile
+import time
+import traceback
+import warnings
+from typing import NamedTuple
+
+import jax
+import numpy as np
+
+from vrbfn_jax import bridge, ppo
+from vrbfn_jax.envs import vector
+from vrbfn_jax.envs.vector import _REPLY_TIMEOUT_S, VectorEnv
+
+
+class Collected(NamedTuple):
+    """One rollout.
+
+    Attributes:
+      batch: the device :class:`~vrbfn_jax.ppo.Batch` of [T, N] arrays.
+      episodes: the stats of the episodes that ended in it (``return``, ``native_return``,
+        ``length``, ``tics``), in env order within each step.
+      time_act_s: seconds of the rollout spent acting (or, with actors, not stepping).
+      time_sim_s: seconds spent stepping the envs.
+    """
+
+    batch: ppo.Batch
+    episodes: list[dict]
+    time_act_s: float
+    time_sim_s: float
+
+
+class HostActing:
+    """Acting in this process (see the module docstring).
+
+    Args:
+      cfg: the run's :class:`~vrbfn_jax.config.TrainConfig`.
+      agent: the run's :class:`~vrbfn_jax.train.Agent` (``policy_step``, ``value_of``, ``inputs``).
+      fixed: the frozen extractor's params.
+      k_act: the acting key.
+      seed: the env seed spec of the first reset (``VectorEnv``'s ``seed``).
+    """
+
+    def __init__(self, cfg, agent, fixed, k_act, seed):
+        from vrbfn_jax import config as C
+
+        self.t_len = cfg.rollout_steps
+        self.agent, self.fixed, self.k_act = agent, fixed, k_act
+        self.venv = VectorEnv(
+            cfg.env,
+            cfg.num_envs,
+            C.num_workers(cfg),
+            seed=seed,
+            env_kwargs=C.env_kwargs(cfg),
+            pin=cfg.pin_cpus,
+        )
+        self.buf = bridge.RolloutBuffer(
+            self.t_len, cfg.num_envs, agent.inputs.shape, agent.inputs.dtype
+        )
+        self.obs = self.venv.reset()
+
+    @property
+    def restarts(self) -> int:
+        """Simulators rebuilt and workers restarted so far."""
+        return self.venv.restarts
+
+    def reset(self, seed) -> None:
+        """Resets every env from the seed spec ``seed`` (the trainer does so at checkpoints)."""
+        self.obs = self.venv.reset(seed=seed)
+
+    def collect(self, state: ppo.TrainState, update: int) -> Collected:
+        policy_step, value_of = self.agent.policy_step, self.agent.value_of
+        fixed, buf, obs = self.fixed, self.buf, self.obs
+        t_sim = t_act = 0.0
+        episodes = []
+        for t in range(self.t_len):
+            step = update * self.t_len + t
+            t0 = time.perf_counter()
+            # One host transfer for the four outputs, not four synchronising ones.
+            action, logp, value, feats = jax.device_get(
+                policy_step(state, fixed, bridge.to_device(obs), self.k_act, np.int32(step))
+            )
+            t1 = time.perf_counter()
+            obs, reward, term, trunc, info = self.venv.step(action)
+            t2 = time.perf_counter()
+            buf.add(t, feats, action, logp, value, reward, term, trunc)
+            if trunc.any():
+                buf.final_values[t] = np.asarray(
+                    value_of(state, fixed, bridge.to_device(info["final_obs"]))
+                )
+            episodes += [ep for _, ep in info["episodes"]]
+            t_act += t1 - t0 + (time.perf_counter() - t2)
+            t_sim += t2 - t1
+        self.obs = obs
+        batch = buf.finish(np.asarray(value_of(state, fixed, bridge.to_device(obs))))
+        return Collected(batch, episodes, t_act, t_sim)
+
+    def close(self) -> None:
+        self.venv.close()
+
+
+# ----------------------------------------------------------------------------------------------
+# Actor processes
+
+
+class _Died(Exception):
+    """An actor process that stopped answering."""
+
+
+_PARTS = ("obs", "actions", "log_probs", "values", "rewards", "terminated", "truncated")
+
+
+def _actor(conn, cfg, w, seeds, fixed, key_data, cpus):
+    """Actor process w: its envs (from ``seeds``) and its JAX, on ``cpus``. Per ``collect``
+    message, one rollout of its envs: ``(parts, final_values, last_values, episodes, errors,
+    time_sim_s)``."""
+    # A session of its own, as the vector env's workers: a Ctrl-C at the terminal goes to the
+    # trainer, which saves and then stops the actors.
+    os.setsid()
+    if cpus:  # before JAX starts, so that its thread pool (and the engines) get these CPUs
+        os.sched_setaffinity(0, cpus)
+    workdir = tempfile.TemporaryDirectory(prefix="vrbfn_actor_")
+    os.chdir(workdir.name)  # ViZDoom writes _vizdoom.ini into it; see vector._worker
+    block = None
+    try:
+        from vrbfn_jax import config as C
+        from vrbfn_jax import envs
+        from vrbfn_jax.train import acting_steps
+
+        kwargs = C.env_kwargs(cfg)
+        probe = envs.make(cfg.env, **kwargs)
+        obs_shape, action_space = probe.observation_space.shape, probe.action_space
+        probe.close()
+        per = len(seeds)
+        obs, final = np.zeros((2, per, *obs_shape), np.uint8)
+        block = vector._Block(cfg.env, kwargs, seeds, obs, final)
+        inputs, policy_step, value_of = acting_steps(cfg, fixed, obs_shape, action_space)
+        fixed = jax.device_put(fixed)  # once, not at every step
+        k_act = jax.random.fold_in(jax.random.wrap_key_data(key_data), w)
+        buf = bridge.RolloutBuffer(cfg.rollout_steps, per, inputs.shape, inputs.dtype)
+        block.reset()
+        conn.send(("ok", None))
+        while True:
+            cmd, arg = conn.recv()
+            if cmd == "close":
+                break
+            if cmd == "reset":
+                block.reset(arg)
+                conn.send(("ok", None))
+                continue
+            state, update = arg
+            state = jax.device_put(state)  # once per rollout, not at every step
+            episodes, errors, t_sim = [], [], 0.0
+            for t in range(cfg.rollout_steps):
+                step = update * cfg.rollout_steps + t
+                action, logp, value, x = jax.device_get(
+                    policy_step(state, fixed, obs, k_act, np.int32(step))
+                )
+                t0 = time.perf_counter()
+                reward, _, term, trunc, eps, errs = block.step(action)
+                t_sim += time.perf_counter() - t0
+                buf.add(t, x, action, logp, value, reward, term, trunc)
+                if trunc.any():
+                    buf.final_values[t] = np.asarray(value_of(state, fixed, final))
+                episodes += [ep for _, ep in eps]
+                errors += errs
+            last = np.asarray(value_of(state, fixed, obs))
+            parts = {k: getattr(buf, k) for k in _PARTS}
+            parts["values"] = buf.values[: cfg.rollout_steps]
+            conn.send(("ok", (parts, buf.final_values, last, episodes, errors, t_sim)))
+    except (EOFError, BrokenPipeError, KeyboardInterrupt):
+        pass  # the trainer is gone: close the simulators rather than orphan them
+    except Exception as err:  # noqa: BLE001 - report it to the trainer, which raises it
+        try:
+            conn.send(("error", f"{type(err).__name__}: {err}\n{traceback.format_exc()}"))
+        except OSError:
+            pass
+    finally:
+        if block is not None:
+            block.close()
+        workdir.cleanup()
+
+
+class ActorActing:
+    """Acting in W actor processes (see the module docstring). The arguments of
+    :class:`HostActing`, and ``actors``: W, which divides ``num_envs``.
+
+    An actor that dies (killed, or an error outside its envs' steps) is restarted with fresh env
+    seeds derived from its old ones, and its part of the rollout is collected again, with a
+    warning. A simulator that dies inside an actor is rebuilt there, as in the vector env.
+    """
+
+    def __init__(self, cfg, agent, fixed, k_act, seed, actors: int):
+        self.cfg, self.w = cfg, actors
+        self.n, self.t_len, self.per = cfg.num_envs, cfg.rollout_steps, cfg.num_envs // actors
+        self.fixed = jax.device_get(fixed)
+        self.key_data = np.asarray(jax.random.key_data(k_act))
+        self.buf = bridge.RolloutBuffer(self.t_len, self.n, agent.inputs.shape, agent.inputs.dtype)
+        self.restarts = 0
+        self._ctx = mp.get_context("forkserver")
+        pin = cfg.pin_cpus and vector._CAN_PIN
+        cpus = sorted(os.sched_getaffinity(0)) if pin else []
+        self._cpus = [vector._share(cpus, w, actors) if pin else [] for w in range(actors)]
+        self._procs, self._conns = [None] * actors, [None] * actors
+        self.reset(seed, start=True)
+
+    def _part(self, w, seeds):
+        return seeds[w * self.per : (w + 1) * self.per]
+
+    def _start(self, w, seeds):
+        parent, child = self._ctx.Pipe()
+        args = (child, self.cfg, w, seeds, self.fixed, self.key_data, self._cpus[w])
+        proc = self._ctx.Process(target=_actor, args=args, daemon=True)
+        proc.start()
+        child.close()
+        self._procs[w], self._conns[w] = proc, parent
+
+    def _recv(self, w):
+        """Actor w's reply; raises ``_Died`` if it is gone, RuntimeError if it failed."""
+        conn = self._conns[w]
+        try:
+            if not conn.poll(_REPLY_TIMEOUT_S):
+                raise TimeoutError(f"no reply in {_REPLY_TIMEOUT_S:.0f} s")
+            status, payload = conn.recv()
+        except (EOFError, OSError, TimeoutError) as err:
+            raise _Died(err) from None
+        if status == "error":
+            raise RuntimeError(f"actor {w} failed: {payload}")
+        return payload
+
+    def _restart(self, w, err):
+        self.restarts += 1
+        warnings.warn(f"actors: actor {w} died ({err}); restarting it", stacklevel=3)
+        proc = self._procs[w]
+        if proc.is_alive():
+            proc.kill()
+        proc.join(timeout=5)
+        seeds = vector._env_seeds(self._seeds[w * self.per] + self.restarts, self.per)
+        self._start(w, seeds)
+        self._recv(w)
+
+    def reset(self, seed, start: bool = False) -> None:
+        """Resets every env from the seed spec ``seed`` (derived as in ``VectorEnv``)."""
+        self._seeds = vector._env_seeds(seed, self.n)
+        for w in range(self.w):
+            if start:
+                self._start(w, self._part(w, self._seeds))
+            else:
+                self._conns[w].send(("reset", self._part(w, self._seeds)))
+        for w in range(self.w):
+            try:
+                self._recv(w)
+            except _Died as err:
+                if start:
+                    raise RuntimeError(f"actor {w} failed to start: {err.args[0]}") from None
+                self._restart(w, err.args[0])
+
+    def collect(self, state: ppo.TrainState, update: int) -> Collected:
+        t0 = time.perf_counter()
+        # What acting reads; the optimiser's state stays here.
+        host_state = jax.device_get(state.replace(opt_state=()))
+        for conn in self._conns:
+            conn.send(("collect", (host_state, update)))
+        buf, episodes, lasts, t_sims = self.buf, [], [], []
+        for w in range(self.w):
+            while True:
+                try:
+                    parts, final_values, last, eps, errors, t_sim = self._recv(w)
+                    break
+                except _Died as err:  # a new actor collects its part again
+                    self._restart(w, err.args[0])
+                    self._conns[w].send(("collect", (host_state, update)))
+            cols = slice(w * self.per, (w + 1) * self.per)
+            for k in _PARTS:
+                getattr(buf, k)[: self.t_len, cols] = parts[k]
+            buf.final_values[:, cols] = final_values
+            lasts.append(last)
+            episodes += eps
+            t_sims.append(t_sim)
+            self.restarts += len(errors)
+            for e in errors:
+                warnings.warn(f"actor {w}: {e}", stacklevel=2)
+        batch = buf.finish(np.concatenate(lasts))
+        t_sim = float(np.mean(t_sims))
+        return Collected(batch, episodes, time.perf_counter() - t0 - t_sim, t_sim)
+
+    def close(self) -> None:
+        for w, conn in enumerate(self._conns):
+            try:
+                conn.send(("close", None))
+            except OSError:
+                pass
+            self._procs[w].join(timeout=10)
+            if self._procs[w].is_alive():
+                self._procs[w].kill()
+
+
+def make(cfg, agent, fixed, k_act, seed) -> HostActing | ActorActing:
+    """The run's acting layout: in this process (``cfg.actors == 0``) or in actor processes."""
+    if cfg.actors:
+        return ActorActing(cfg, agent, fixed, k_act, seed, cfg.actors)
+    return HostActing(cfg, agent, fixed, k_act, seed)
