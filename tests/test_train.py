@@ -163,6 +163,15 @@ def test_how_envs_are_driven_is_not_compared():
     assert C.differences(saved, C.to_dict(C.TrainConfig(pin_cpus=False, num_workers=2))) == []
 
 
+def test_where_the_policy_acts_is_compared_and_old_runs_acted_here():
+    """``actors`` changes the floats, so it is compared; a run saved before the field existed
+    acted in the trainer's process, which is ``actors=0``."""
+    saved = C.to_dict(C.TrainConfig())
+    del saved["actors"]
+    assert C.differences(saved, C.to_dict(C.TrainConfig())) == []
+    assert C.differences(saved, C.to_dict(C.TrainConfig(actors=2))) == ["actors: 0 -> 2"]
+
+
 def test_only_the_methods_own_section_is_compared():
     saved = C.to_dict(C.TrainConfig(method="vrbfn"))
     other_auto = C.TrainConfig(method="vrbfn", auto=C.AutoConfig(epochs=3, plateau=0.0))
@@ -270,6 +279,7 @@ def test_simulator_killed_mid_run_is_restarted_and_logged(tmp_path, monkeypatch)
         (["--seed=-1"], "SEED must be >= 0, got -1"),
         (["--eval-policy", "max"], "valid: greedy, sample"),
         (["--method", "auto", "--auto.plateau", "1"], "auto.plateau must be in [0, 1), got 1.0"),
+        (["--actors", "3"], "actors=3 must be 0 or divide num_envs=8"),
     ],
 )
 def test_bad_arguments_exit_2_with_one_line(args, match, capsys):
@@ -366,3 +376,54 @@ def test_a_killed_trainer_leaves_no_simulator_behind(tmp_path, workers):
     while (left := _engines(tag)) and time.monotonic() < deadline:
         time.sleep(0.2)
     assert not left, f"{len(left)} ViZDoom engines outlived the trainer"
+
+
+# The actor layout (``--actors``): each actor process acts and steps its own envs.
+ACTORS = [*SMALL, "--eval-episodes", "0", "--actors", "2"]
+
+
+def test_actors_killed_trainer_resumes_bit_identically_and_leaves_no_simulator(tmp_path):
+    """With actors, as in this process: same seed, same run; a SIGKILLed trainer's actors close
+    their engines; the run resumed from its checkpoint equals the uninterrupted one."""
+    runs_a, runs_b = str(tmp_path / "a"), str(tmp_path / "b")
+    plain = _run_cli([*ACTORS, "--runs", runs_a], tmp_path)
+    assert plain.returncode == 0, plain.stderr
+    tag = f"{os.getpid()}-actors-{time.monotonic_ns()}"
+    killed = _run_cli(
+        [*ACTORS, "--runs", runs_b], tmp_path, {"VRBFN_FAULT": "kill@3", "VRBFN_TEST_TAG": tag}
+    )
+    assert killed.returncode == -9
+    deadline = time.monotonic() + 15
+    while (left := _engines(tag)) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not left, f"{len(left)} ViZDoom engines outlived the trainer"
+    resumed = _run_cli([*ACTORS, "--runs", runs_b], tmp_path)
+    assert resumed.returncode == 0, resumed.stderr
+    assert "resuming from the checkpoint at update 2" in resumed.stdout
+    cfg = cli.parse([*ACTORS, "--runs", runs_a])
+    state_a, meta_a = _final_params(rundir.run_path(cfg), cfg)
+    path_b = Path(runs_b).resolve() / "hgs" / "vrbfn" / "seed0"
+    state_b, meta_b = _final_params(path_b, cfg)
+    chex.assert_trees_all_equal(state_a, state_b)
+    assert meta_a == meta_b
+    rows_a = _numbers(rundir.read_metrics(rundir.run_path(cfg)))
+    assert rows_a == _numbers(rundir.read_metrics(path_b))
+    # The same PPO, other floats than acting in this process (the config's docstring says why).
+    here = T.train(_cfg(tmp_path / "here", eval_episodes=0), log=_quiet, progress=False)
+    rows_here = _numbers(rundir.read_metrics(here.path))
+    assert [r["env_steps"] for r in rows_a] == [r["env_steps"] for r in rows_here]
+    assert rows_a != rows_here
+
+
+@pytest.mark.parametrize(
+    "fault, match", [("actorkill", "actor 0 died"), ("simkill", "simulator died")]
+)
+def test_actors_a_dead_actor_or_simulator_is_replaced_and_logged(
+    tmp_path, monkeypatch, fault, match
+):
+    monkeypatch.setenv("VRBFN_FAULT", f"{fault}@2")
+    with pytest.warns(UserWarning, match=match):
+        out = T.train(_cfg(tmp_path, eval_episodes=0, actors=2), log=_quiet, progress=False)
+    assert out.status == "finished"
+    rows = rundir.read_metrics(out.path)
+    assert [int(r["restarts"]) for r in rows] == [0, 0, 1, 1, 1, 1]

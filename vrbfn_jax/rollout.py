@@ -229,8 +229,19 @@ class ActorActing:
         self._procs, self._conns = [None] * actors, [None] * actors
         self.reset(seed, start=True)
 
+    @property
+    def pids(self) -> list[int]:
+        """The actor processes' PIDs (the fault tests kill one)."""
+        return [p.pid for p in self._procs]
+
     def _part(self, w, seeds):
         return seeds[w * self.per : (w + 1) * self.per]
+
+    def _send(self, w, msg) -> None:
+        try:
+            self._conns[w].send(msg)
+        except OSError:
+            pass  # the actor is dead: _recv finds out and restarts it
 
     def _start(self, w, seeds):
         parent, child = self._ctx.Pipe()
@@ -271,7 +282,7 @@ class ActorActing:
             if start:
                 self._start(w, self._part(w, self._seeds))
             else:
-                self._conns[w].send(("reset", self._part(w, self._seeds)))
+                self._send(w, ("reset", self._part(w, self._seeds)))
         for w in range(self.w):
             try:
                 self._recv(w)
@@ -284,8 +295,8 @@ class ActorActing:
         t0 = time.perf_counter()
         # What acting reads; the optimiser's state stays here.
         host_state = jax.device_get(state.replace(opt_state=()))
-        for conn in self._conns:
-            conn.send(("collect", (host_state, update)))
+        for w in range(self.w):
+            self._send(w, ("collect", (host_state, update)))
         buf, episodes, lasts, t_sims = self.buf, [], [], []
         for w in range(self.w):
             while True:
@@ -294,7 +305,7 @@ class ActorActing:
                     break
                 except _Died as err:  # a new actor collects its part again
                     self._restart(w, err.args[0])
-                    self._conns[w].send(("collect", (host_state, update)))
+                    self._send(w, ("collect", (host_state, update)))
             cols = slice(w * self.per, (w + 1) * self.per)
             for k in _PARTS:
                 getattr(buf, k)[: self.t_len, cols] = parts[k]

@@ -171,17 +171,20 @@ def trainable_params(state: ppo.TrainState) -> dict[str, int]:
     }
 
 
-def _inject_fault(update: int) -> None:
+def _inject_fault(update: int, acting=None) -> None:
     """Fault injection for the tests, after update N: ``VRBFN_FAULT=kill@N`` (SIGKILL to the
     trainer), ``sigint@N`` (SIGINT to the trainer), ``groupint@N`` (SIGINT to its whole process
-    group, as a terminal's Ctrl-C) or ``simkill@N`` (SIGKILL to one ViZDoom simulator)."""
+    group, as a terminal's Ctrl-C), ``simkill@N`` (SIGKILL to one ViZDoom simulator) or
+    ``actorkill@N`` (SIGKILL to actor 0, with ``actors``)."""
     spec = os.environ.get("VRBFN_FAULT")
     if not spec:
         return
     kind, at = spec.split("@")
     if int(at) != update:
         return
-    if kind == "simkill":
+    if kind == "actorkill":
+        os.kill(acting.pids[0], signal.SIGKILL)
+    elif kind == "simkill":
         import psutil  # a dev dependency, needed only here
 
         sims = [p for p in psutil.Process().children(recursive=True) if "vizdoom" in p.name()]
@@ -555,7 +558,7 @@ def _loop(
                     save(done)
                     if done < total:
                         acting.reset(_env_seed(cfg, done))
-                _inject_fault(done)
+                _inject_fault(done, acting)
                 if interrupt.requested and done < total:
                     if ckpt.latest() != done:
                         save(done)
