@@ -13,6 +13,7 @@ METHOD        ?= vrbfn
 STEPS         ?= 1000000
 EVAL_EPISODES ?= 1000
 RUNS          ?= runs
+ACTORS        ?= 0
 
 ENVS          ?= $(ENV)
 METHODS       ?= $(METHOD)
@@ -58,7 +59,7 @@ test: $(STAMP)
 
 exp: $(STAMP)
 	$(PY) -m experiments.train --env $(ENV) --seed $(SEED) --method $(METHOD) \
-	    --steps $(STEPS) --eval-episodes $(EVAL_EPISODES) --runs $(RUNS)
+	    --steps $(STEPS) --eval-episodes $(EVAL_EPISODES) --runs $(RUNS) --actors $(ACTORS)
 
 # A grid of runs on Ray (a local cluster, or RAY_ADDRESS's); TRAIN_ARGS go to every cell.
 sweep: $(STAMP)

@@ -3,7 +3,8 @@
 Both train on hgs for the same number of env steps from a fresh process, with no evaluation:
 
 - ours: ``python -m experiments.train --env hgs --steps N --eval-episodes 0`` (VRBFN-PPO, the
-  defaults of ``make exp``: 8 envs stepped in-process);
+  defaults of ``make exp``: 8 envs stepped in-process, acting here);
+- ours with actors: the same with ``--actors 2`` (acting in 2 actor processes);
 - SB3: ``PPO("CnnPolicy")`` (PyTorch on the CPU, NatureCNN) on 8 ``SubprocVecEnv`` copies of our
   own hgs env, so the same 64 x 64 frames (HUD drawn), frame skip and paper reward; CleanRL's
   Atari settings (128 steps per env, 4 epochs, minibatches of 256, lr 2.5e-4).
@@ -79,6 +80,10 @@ def commands(steps: int, runs: str) -> dict[str, list[str]]:
             *(py, "-m", "experiments.train", "--env", "hgs", "--steps", str(steps)),
             *("--eval-episodes", "0", "--runs", runs, "--overwrite"),
         ],
+        "ours_actors": [
+            *(py, "-m", "experiments.train", "--env", "hgs", "--steps", str(steps)),
+            *("--eval-episodes", "0", "--runs", runs, "--overwrite", "--actors", "2"),
+        ],
         "sb3": [py, "-m", "experiments.bench_peers", "--sb3", "--steps", str(steps)],
     }
 
@@ -100,7 +105,7 @@ def main(argv=None) -> int:
         )
         return 2
     t0 = time.perf_counter()
-    walls: dict[str, list[float]] = {"ours": [], "sb3": []}
+    walls: dict[str, list[float]] = {k: [] for k in commands(args.steps, "")}
     with tempfile.TemporaryDirectory(prefix="bench_peers_") as runs:
         for r in range(args.rounds):
             for name, cmd in commands(args.steps, runs).items():
@@ -112,6 +117,7 @@ def main(argv=None) -> int:
         "wall_s": walls,
         "steps_per_s": {k: round(args.steps / v, 1) for k, v in med.items()},
         "ratio_sb3_to_ours": round(med["sb3"] / med["ours"], 2),
+        "ratio_sb3_to_ours_actors": round(med["sb3"] / med["ours_actors"], 2),
         "target_ratio": ">= 4",
     }
     cmd = f"python -m experiments.bench_peers --steps {args.steps} --rounds {args.rounds}"

@@ -2,7 +2,8 @@
 
 Runs ``vrbfn_jax.train`` for a fixed number of steps (no evaluation) in scratch run directories,
 in the trainer's default mode, with the env threads unpinned (``--no-pin-cpus``, the mode before
-issue 11) and with 2 worker processes, alternated. From the metrics it
+issue 11), with 2 worker processes, and acting in 2 actor processes (``--actors 2``),
+alternated. From the metrics it
 reports simulation, acting (of which extraction, timed apart on the same batch size) and
 learning. The bare-engine throughput (a ``DoomGame`` loop with the same settings, one process
 per core) is measured in the same run as the baseline. Writes ``results/bench_train.json``.
@@ -108,6 +109,7 @@ def main(argv=None):
     sps = steps_timed / loop_s
     sps_workers = res["workers"]["steps"] / res["workers"]["loop_s"]
     sps_unpinned = res["unpinned"]["steps"] / res["unpinned"]["loop_s"]
+    sps_actors = res["actors"]["steps"] / res["actors"]["loop_s"]
     share = lambda r, k: round(r[k] / r["loop_s"], 3)
     figures = {
         "settings": {
@@ -129,6 +131,13 @@ def main(argv=None):
             "acting": share(res["unpinned"], "act"),
             "learning": share(res["unpinned"], "learn"),
         },
+        "actors_steps_per_s": round(sps_actors, 1),
+        "actors_to_default": round(sps_actors / sps, 3),
+        "actors_time_share": {
+            "simulation": share(res["actors"], "sim"),
+            "acting": share(res["actors"], "act"),
+            "learning": share(res["actors"], "learn"),
+        },
         "whole_run_wall_s": round(wall, 1),
         "time_share": {
             "simulation": round(t_sim / loop_s, 3),
@@ -138,6 +147,7 @@ def main(argv=None):
         },
         "bare_engine_steps_per_s": round(bare, 1),
         "ratio_to_bare_engine": round(sps / bare, 3),
+        "actors_ratio_to_bare_engine": round(sps_actors / bare, 3),
         "target": "issue 11: ratio_to_bare_engine >= 0.30",
     }
     print(
@@ -152,6 +162,11 @@ def main(argv=None):
     print(
         f"  unpinned          {sps_unpinned:8.0f} env-steps/s  "
         f"(default / unpinned = {figures['default_to_unpinned']})"
+    )
+    print(
+        f"  with 2 actors     {sps_actors:8.0f} env-steps/s  "
+        f"(actors / default = {figures['actors_to_default']}, "
+        f"ratio to bare {figures['actors_ratio_to_bare_engine']})"
     )
     print(f"  bare engine       {bare:8.0f} env-steps/s  (ratio {figures['ratio_to_bare_engine']})")
     for k, v in figures["time_share"].items():
