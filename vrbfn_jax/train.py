@@ -1,8 +1,9 @@
-"""The training host loop: envs -> bridge -> extract -> act -> buffer -> PPO update, repeated.
+"""The training host loop: a rollout (envs -> extract -> act -> buffer) -> PPO update, repeated.
 
-One call of :func:`train` runs (or resumes, or reports) one run directory. Per env step: one
-jitted ``policy_step`` (extraction and acting together) and one vector-env step. Per rollout:
-one jitted ``update``. Everything random derives from ``cfg.seed``:
+One call of :func:`train` runs (or resumes, or reports) one run directory. Per rollout,
+:mod:`vrbfn_jax.rollout` runs one jitted ``policy_step`` (extraction and acting together) and
+one vector-env step per env step, in this process or in actor processes (``cfg.actors``); then
+one jitted ``update`` runs here. Everything random derives from ``cfg.seed``:
 
 - ``jax.random.key(seed)`` splits into the extractor's key, the heads' init key and the loop key;
   the loop key gives each env step's action key by ``fold_in(step)`` and each update's key by
