@@ -90,8 +90,10 @@ def write_result(name: str, figures: dict, command: str, wall_s: float) -> Path:
         "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "wall_s": round(wall_s, 2),
         "machine": machine(),
-        **figures,
     }
+    if clash := set(record) & set(figures):  # a figure must not hide how it was obtained
+        raise ValueError(f"figures use the record's own keys: {sorted(clash)}")
+    record |= figures
     path = RESULTS / f"{name}.json"
     path.write_text(json.dumps(record, indent=2) + "\n")
     return path

@@ -114,7 +114,7 @@ def main(argv=None) -> int:
     med = {k: statistics.median(v) for k, v in walls.items()}
     figures = {
         "settings": {"env": "hgs", "steps": args.steps, "rounds": args.rounds, "sb3": SB3_SETTINGS},
-        "wall_s": walls,
+        "command_wall_s": walls,
         "steps_per_s": {k: round(args.steps / v, 1) for k, v in med.items()},
         "ratio_sb3_to_ours": round(med["sb3"] / med["ours"], 2),
         "ratio_sb3_to_ours_actors": round(med["sb3"] / med["ours_actors"], 2),

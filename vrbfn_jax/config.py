@@ -118,7 +118,7 @@ class TrainConfig:
     env threads or workers stepping between (the layout of every committed run). W > 0: in W
     actor processes, each pinned to its share of the CPUs with num_envs/W envs and a JAX of its
     own, acting and stepping for a whole rollout while the trainer waits to update (Sample
-    Factory's rollout workers; num_workers is then unused). 2 trains hgs x1.24 faster on the
+    Factory's rollout workers; num_workers is then unused). 2 trains hgs x1.25 faster on the
     2-core VMs (results/README.md). Same PPO, other floats: a run with W actors does not
     reproduce one with 0 bit for bit, so W is compared on resume. W must divide num_envs."""
     pin_cpus: bool = True
@@ -255,11 +255,11 @@ def to_dict(cfg) -> dict:
 
 # Fields that change where a run lives or how it is driven, not what it computes.
 NOT_COMPARED = ("runs", "overwrite", "eval_episodes", "eval_policy", "num_workers", "pin_cpus")
-# Each method's own settings: another method's section does not change what a run computes, so a
-# run is not refused for it (a new auto.* default must not orphan every vrbfn run).
 # Fields added since runs were first saved, with the value that a saved config without them
 # ran with: such a run is the same run, not a different config.
 ADDED = {"actors": 0}
+# Each method's own settings: another method's section does not change what a run computes, so a
+# run is not refused for it (a new auto.* default must not orphan every vrbfn run).
 SECTIONS = {"vrbfn": "vrbfn", "cnn": "cnn", "cnn_auto": "cnn", "cnn_rdm": "cnn"}
 SECTIONS |= {"auto": "auto", "resnet": "resnet", "random": None}
 
