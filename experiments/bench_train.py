@@ -111,6 +111,11 @@ def main(argv=None):
     sps_unpinned = res["unpinned"]["steps"] / res["unpinned"]["loop_s"]
     sps_actors = res["actors"]["steps"] / res["actors"]["loop_s"]
     share = lambda r, k: round(r[k] / r["loop_s"], 3)
+    split = lambda r: {
+        "simulation": share(r, "sim"),
+        "acting": share(r, "act"),
+        "learning": share(r, "learn"),
+    }
     figures = {
         "settings": {
             "env": cfg.env,
@@ -126,18 +131,10 @@ def main(argv=None):
         "default_to_2_workers": round(sps / sps_workers, 3),
         "unpinned_steps_per_s": round(sps_unpinned, 1),
         "default_to_unpinned": round(sps / sps_unpinned, 3),
-        "unpinned_time_share": {
-            "simulation": share(res["unpinned"], "sim"),
-            "acting": share(res["unpinned"], "act"),
-            "learning": share(res["unpinned"], "learn"),
-        },
+        "unpinned_time_share": split(res["unpinned"]),
         "actors_steps_per_s": round(sps_actors, 1),
         "actors_to_default": round(sps_actors / sps, 3),
-        "actors_time_share": {
-            "simulation": share(res["actors"], "sim"),
-            "acting": share(res["actors"], "act"),
-            "learning": share(res["actors"], "learn"),
-        },
+        "actors_time_share": split(res["actors"]),
         "whole_run_wall_s": round(wall, 1),
         "time_share": {
             "simulation": round(t_sim / loop_s, 3),

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
-import tempfile
 import time
 import traceback
 import warnings
@@ -35,7 +34,7 @@ import numpy as np
 
 from vrbfn_jax import bridge, ppo
 from vrbfn_jax.envs import vector
-from vrbfn_jax.envs.vector import _REPLY_TIMEOUT_S, VectorEnv
+from vrbfn_jax.envs.vector import VectorEnv
 
 
 class Collected(NamedTuple):
@@ -139,13 +138,8 @@ def _actor(conn, cfg, w, seeds, fixed, key_data, cpus):
     """Actor process w: its envs (from ``seeds``) and its JAX, on ``cpus``. Per ``collect``
     message, one rollout of its envs: ``(parts, final_values, last_values, episodes, errors,
     time_sim_s)``."""
-    # A session of its own, as the vector env's workers: a Ctrl-C at the terminal goes to the
-    # trainer, which saves and then stops the actors.
-    os.setsid()
-    if cpus:  # before JAX starts, so that its thread pool (and the engines) get these CPUs
-        os.sched_setaffinity(0, cpus)
-    workdir = tempfile.TemporaryDirectory(prefix="vrbfn_actor_")
-    os.chdir(workdir.name)  # ViZDoom writes _vizdoom.ini into it; see vector._worker
+    # Before JAX starts, so that its thread pool gets the actor's CPUs, as the engines do.
+    workdir = vector.child_setup(cpus, "vrbfn_actor_")
     block = None
     try:
         from vrbfn_jax import config as C
@@ -253,11 +247,8 @@ class ActorActing:
 
     def _recv(self, w):
         """Actor w's reply; raises ``_Died`` if it is gone, RuntimeError if it failed."""
-        conn = self._conns[w]
         try:
-            if not conn.poll(_REPLY_TIMEOUT_S):
-                raise TimeoutError(f"no reply in {_REPLY_TIMEOUT_S:.0f} s")
-            status, payload = conn.recv()
+            status, payload = vector.reply(self._conns[w])
         except (EOFError, OSError, TimeoutError) as err:
             raise _Died(err) from None
         if status == "error":
@@ -267,10 +258,7 @@ class ActorActing:
     def _restart(self, w, err):
         self.restarts += 1
         warnings.warn(f"actors: actor {w} died ({err}); restarting it", stacklevel=3)
-        proc = self._procs[w]
-        if proc.is_alive():
-            proc.kill()
-        proc.join(timeout=5)
+        vector.stop(self._procs[w])
         seeds = vector._env_seeds(self._seeds[w * self.per] + self.restarts, self.per)
         self._start(w, seeds)
         self._recv(w)
@@ -327,8 +315,7 @@ class ActorActing:
             except OSError:
                 pass
             self._procs[w].join(timeout=10)
-            if self._procs[w].is_alive():
-                self._procs[w].kill()
+            vector.stop(self._procs[w])
 
 
 def make(cfg, agent, fixed, k_act, seed) -> HostActing | ActorActing:

@@ -182,16 +182,37 @@ class _Block:
             env.close()
 
 
-def _worker(conn, shm_name, shape, lo, hi, name, kwargs, seeds, threads, cpus):
-    # A session of its own: a Ctrl-C at the terminal goes to the trainer, which saves and stops
-    # the workers itself, not to the workers and their simulators.
+def child_setup(cpus: list[int], prefix: str) -> tempfile.TemporaryDirectory:
+    """What a child process that steps simulators (a worker here, an actor in ``rollout``)
+    does first. It takes a session of its own: a Ctrl-C at the terminal goes to the trainer,
+    which saves and stops its children itself. It keeps to its share of the CPUs (``cpus``;
+    none: all), which its engines inherit (see _Block on why). And it works in a private
+    directory, returned: ViZDoom writes _vizdoom.ini and _vizdoom/ into it, and children
+    creating the same folder at once race (seen: "Failed to create ./_vizdoom/")."""
     os.setsid()
-    if cpus:  # its share of the CPUs, which its engines inherit (see _Block on why)
+    if cpus:
         os.sched_setaffinity(0, cpus)
-    # A private working directory: ViZDoom writes _vizdoom.ini and _vizdoom/ into it, and
-    # workers creating the same folder at once race (seen: "Failed to create ./_vizdoom/").
-    workdir = tempfile.TemporaryDirectory(prefix="vrbfn_worker_")
+    workdir = tempfile.TemporaryDirectory(prefix=prefix)
     os.chdir(workdir.name)
+    return workdir
+
+
+def reply(conn):
+    """A child's ``(status, payload)``; EOFError, OSError or TimeoutError if it is gone."""
+    if not conn.poll(_REPLY_TIMEOUT_S):
+        raise TimeoutError(f"no reply in {_REPLY_TIMEOUT_S:.0f} s")
+    return conn.recv()
+
+
+def stop(proc) -> None:
+    """Kills a child process that is still alive, and reaps it."""
+    if proc.is_alive():
+        proc.kill()
+    proc.join(timeout=5)
+
+
+def _worker(conn, shm_name, shape, lo, hi, name, kwargs, seeds, threads, cpus):
+    workdir = child_setup(cpus, "vrbfn_worker_")
     shm = shared_memory.SharedMemory(name=shm_name)
     buf = block = None
     try:
@@ -320,11 +341,8 @@ class VectorEnv:
         self._recv(w, restart=False)
 
     def _recv(self, w, restart=True):
-        conn = self._conns[w]
         try:
-            if not conn.poll(_REPLY_TIMEOUT_S):
-                raise TimeoutError(f"no reply in {_REPLY_TIMEOUT_S:.0f} s")
-            status, payload = conn.recv()
+            status, payload = reply(self._conns[w])
         except (EOFError, OSError, TimeoutError) as err:
             if not restart:
                 raise RuntimeError(f"worker {w} failed to start: {err}") from None
@@ -341,10 +359,7 @@ class VectorEnv:
         """Replaces a dead worker; its episodes in flight end as truncated."""
         self.restarts += 1
         warnings.warn(f"vector env: worker {w} died ({err}); restarting it", stacklevel=3)
-        proc = self._procs[w]
-        if proc.is_alive():
-            proc.kill()
-        proc.join(timeout=5)
+        stop(self._procs[w])
         lo, hi = w * self._per, (w + 1) * self._per
         self._buf[1, lo:hi] = self._last_obs[lo:hi]
         seeds = _env_seeds(self.seeds[lo] + self.restarts, self._per)
@@ -440,8 +455,7 @@ class VectorEnv:
             except (OSError, EOFError):
                 pass
             self._procs[w].join(timeout=5)
-            if self._procs[w].is_alive():
-                self._procs[w].kill()
+            stop(self._procs[w])
         self._shm.close()
         self._shm.unlink()
         self._shm = None
