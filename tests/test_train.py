@@ -221,10 +221,12 @@ def test_sigint_saves_and_says_how_to_resume(tmp_path):
     assert done.returncode == 0 and "resuming from the checkpoint at update 3" in done.stdout
 
 
-def test_ctrl_c_at_the_terminal_spares_the_simulators(tmp_path):
+@pytest.mark.parametrize("actors", ["0", "2"])
+def test_ctrl_c_at_the_terminal_spares_the_simulators(tmp_path, actors):
     """A terminal's Ctrl-C reaches the whole process group, ViZDoom's engine processes too
-    (they are the trainer's children when envs step in-process): only the trainer acts on it."""
-    args = [*SMALL, "--eval-episodes", "0", "--runs", str(tmp_path / "runs")]
+    (they are the trainer's children when envs step in-process): only the trainer acts on it.
+    Actor processes, in a session of their own, do not see it."""
+    args = [*SMALL, "--eval-episodes", "0", "--runs", str(tmp_path / "runs"), "--actors", actors]
     out = _run_cli(args, tmp_path, {"VRBFN_FAULT": "groupint@3"}, new_session=True)
     assert out.returncode == 130, out.stderr
     assert "checkpoint saved at update 3" in out.stdout
