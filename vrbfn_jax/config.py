@@ -117,8 +117,8 @@ class TrainConfig:
     """Where the policy acts. 0: in the trainer's process, on all num_envs frames at once, the
     env threads or workers stepping between (the layout of every committed run). W > 0: in W
     actor processes, each pinned to its share of the CPUs with num_envs/W envs and a JAX of its
-    own, acting and stepping for a whole rollout while the trainer waits to update (Sample
-    Factory's rollout workers; num_workers is then unused). 2 trains hgs x1.25 faster on the
+    own on the CPU, acting and stepping for a whole rollout while the trainer waits to update
+    (Sample Factory's rollout workers; num_workers is then unused). 2 trains hgs x1.25 faster on the
     2-core VMs (results/README.md). Same PPO, other floats: a run with W actors does not
     reproduce one with 0 bit for bit, so W is compared on resume. W must divide num_envs."""
     pin_cpus: bool = True

@@ -140,6 +140,9 @@ def _actor(conn, cfg, w, seeds, fixed, key_data, cpus):
     time_sim_s)``."""
     # Before JAX starts, so that its thread pool gets the actor's CPUs, as the engines do.
     workdir = vector.child_setup(cpus, "vrbfn_actor_")
+    # Actors act on the CPU, by design (small batches). It also keeps W processes from each
+    # claiming most of a GPU's memory, as JAX does by default.
+    jax.config.update("jax_platforms", "cpu")
     block = None
     try:
         from vrbfn_jax import config as C
