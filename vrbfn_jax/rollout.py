@@ -25,11 +25,11 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import time
-import traceback
 import warnings
 from typing import NamedTuple
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from vrbfn_jax import bridge, ppo
@@ -55,45 +55,34 @@ class Collected(NamedTuple):
 
 
 class HostActing:
-    """Acting in this process (see the module docstring).
+    """Acting in this process (see the module docstring): one rollout of ``venv``'s envs.
 
     Args:
-      cfg: the run's :class:`~vrbfn_jax.config.TrainConfig`.
-      agent: the run's :class:`~vrbfn_jax.train.Agent` (``policy_step``, ``value_of``, ``inputs``).
+      venv: the :class:`~vrbfn_jax.envs.vector.VectorEnv` stepped.
+      policy_step, value_of, inputs: the agent's, as in :class:`~vrbfn_jax.train.Agent`.
       fixed: the frozen extractor's params.
       k_act: the acting key.
-      seed: the env seed spec of the first reset (``VectorEnv``'s ``seed``).
+      rollout_steps: T.
     """
 
-    def __init__(self, cfg, agent, fixed, k_act, seed):
-        from vrbfn_jax import config as C
-
-        self.t_len = cfg.rollout_steps
-        self.agent, self.fixed, self.k_act = agent, fixed, k_act
-        self.venv = VectorEnv(
-            cfg.env,
-            cfg.num_envs,
-            C.num_workers(cfg),
-            seed=seed,
-            env_kwargs=C.env_kwargs(cfg),
-            pin=cfg.pin_cpus,
-        )
-        self.buf = bridge.RolloutBuffer(
-            self.t_len, cfg.num_envs, agent.inputs.shape, agent.inputs.dtype
-        )
-        self.obs = self.venv.reset()
+    def __init__(self, venv, policy_step, value_of, inputs, fixed, k_act, rollout_steps):
+        self.venv, self.policy_step, self.value_of = venv, policy_step, value_of
+        self.fixed, self.k_act, self.t_len = fixed, k_act, rollout_steps
+        self.buf = bridge.RolloutBuffer(rollout_steps, venv.num_envs, inputs.shape, inputs.dtype)
+        self.obs = venv.reset()
 
     @property
     def restarts(self) -> int:
         """Simulators rebuilt and workers restarted so far."""
         return self.venv.restarts
 
-    def reset(self, seed) -> None:
-        """Resets every env from the seed spec ``seed`` (the trainer does so at checkpoints)."""
-        self.obs = self.venv.reset(seed=seed)
+    def reset(self, seed=None, env_seeds=None) -> None:
+        """Resets every env from the seed spec ``seed`` (the trainer does so at checkpoints),
+        or with ``env_seeds``."""
+        self.obs = self.venv.reset(seed=seed, env_seeds=env_seeds)
 
     def collect(self, state: ppo.TrainState, update: int) -> Collected:
-        policy_step, value_of = self.agent.policy_step, self.agent.value_of
+        policy_step, value_of = self.policy_step, self.value_of
         fixed, buf, obs = self.fixed, self.buf, self.obs
         t_sim = t_act = 0.0
         episodes = []
@@ -131,93 +120,81 @@ class _Died(Exception):
     """An actor process that stopped answering."""
 
 
-_PARTS = ("obs", "actions", "log_probs", "values", "rewards", "terminated", "truncated")
-
-
 def _actor(conn, cfg, w, seeds, fixed, key_data, cpus):
-    """Actor process w: its envs (from ``seeds``) and its JAX, on ``cpus``. Per ``collect``
-    message, one rollout of its envs: ``(parts, final_values, last_values, episodes, errors,
-    time_sim_s)``."""
+    """Actor process w: its envs (``seeds``) and its JAX, on ``cpus``, acting as
+    :class:`HostActing` does. Per ``collect`` message, one rollout: ``(host batch, episodes,
+    warnings, simulator rebuilds, time_sim_s)``."""
     # Before JAX starts, so that its thread pool gets the actor's CPUs, as the engines do.
     workdir = vector.child_setup(cpus, "vrbfn_actor_")
     # Actors act on the CPU, by design (small batches). It also keeps W processes from each
     # claiming most of a GPU's memory, as JAX does by default.
     jax.config.update("jax_platforms", "cpu")
-    block = None
+    acting = None
     try:
         from vrbfn_jax import config as C
-        from vrbfn_jax import envs
         from vrbfn_jax.train import acting_steps
 
-        kwargs = C.env_kwargs(cfg)
-        probe = envs.make(cfg.env, **kwargs)
-        obs_shape, action_space = probe.observation_space.shape, probe.action_space
-        probe.close()
-        per = len(seeds)
-        obs, final = np.zeros((2, per, *obs_shape), np.uint8)
-        block = vector._Block(cfg.env, kwargs, seeds, obs, final)
-        inputs, policy_step, value_of = acting_steps(cfg, fixed, obs_shape, action_space)
-        fixed = jax.device_put(fixed)  # once, not at every step
+        # Stepped in order on this process's CPUs: threads would only contend here.
+        venv = VectorEnv(
+            cfg.env, len(seeds), env_kwargs=C.env_kwargs(cfg), threads=False, env_seeds=seeds
+        )
+        space = venv.single_observation_space.shape, venv.single_action_space
+        inputs, policy_step, value_of = acting_steps(cfg, fixed, *space)
         k_act = jax.random.fold_in(jax.random.wrap_key_data(key_data), w)
-        buf = bridge.RolloutBuffer(cfg.rollout_steps, per, inputs.shape, inputs.dtype)
-        block.reset()
+        acting = HostActing(
+            venv, policy_step, value_of, inputs, jax.device_put(fixed), k_act, cfg.rollout_steps
+        )
         conn.send(("ok", None))
         while True:
             cmd, arg = conn.recv()
             if cmd == "close":
                 break
             if cmd == "reset":
-                block.reset(arg)
+                acting.reset(env_seeds=arg)
                 conn.send(("ok", None))
                 continue
             state, update = arg
-            state = jax.device_put(state)  # once per rollout, not at every step
-            episodes, errors, t_sim = [], [], 0.0
-            for t in range(cfg.rollout_steps):
-                step = update * cfg.rollout_steps + t
-                action, logp, value, x = jax.device_get(
-                    policy_step(state, fixed, obs, k_act, np.int32(step))
-                )
-                t0 = time.perf_counter()
-                reward, _, term, trunc, eps, errs = block.step(action)
-                t_sim += time.perf_counter() - t0
-                buf.add(t, x, action, logp, value, reward, term, trunc)
-                if trunc.any():
-                    buf.final_values[t] = np.asarray(value_of(state, fixed, final))
-                episodes += [ep for _, ep in eps]
-                errors += errs
-            last = np.asarray(value_of(state, fixed, obs))
-            parts = {k: getattr(buf, k) for k in _PARTS}
-            parts["values"] = buf.values[: cfg.rollout_steps]
-            conn.send(("ok", (parts, buf.final_values, last, episodes, errors, t_sim)))
+            restarts = acting.restarts
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always")  # the trainer shows them, once each
+                # The params once per rollout, not at every step.
+                got = acting.collect(jax.device_put(state), update)
+            said = [str(m.message) for m in caught]
+            rebuilt = acting.restarts - restarts
+            out = (jax.device_get(got.batch), got.episodes, said, rebuilt, got.time_sim_s)
+            conn.send(("ok", out))
     except (EOFError, BrokenPipeError, KeyboardInterrupt):
         pass  # the trainer is gone: close the simulators rather than orphan them
     except Exception as err:  # noqa: BLE001 - report it to the trainer, which raises it
-        try:
-            conn.send(("error", f"{type(err).__name__}: {err}\n{traceback.format_exc()}"))
-        except OSError:
-            pass
+        vector.report(conn, err)
     finally:
-        if block is not None:
-            block.close()
+        if acting is not None:
+            acting.close()
         workdir.cleanup()
 
 
 class ActorActing:
-    """Acting in W actor processes (see the module docstring). The arguments of
-    :class:`HostActing`, and ``actors``: W, which divides ``num_envs``.
+    """Acting in W actor processes (see the module docstring), each a :class:`HostActing` of
+    its own share of the envs.
+
+    Args:
+      cfg: the run's :class:`~vrbfn_jax.config.TrainConfig`; each actor builds its acting
+        functions from it.
+      fixed: the frozen extractor's params.
+      k_act: the acting key; actor w acts with ``fold_in(k_act, w)``.
+      seed: the env seed spec of the first reset, derived as in ``VectorEnv``.
+      actors: W, which divides ``num_envs``.
 
     An actor that dies (killed, or an error outside its envs' steps) is restarted with fresh env
     seeds derived from its old ones, and its part of the rollout is collected again, with a
     warning. A simulator that dies inside an actor is rebuilt there, as in the vector env.
     """
 
-    def __init__(self, cfg, agent, fixed, k_act, seed, actors: int):
+    def __init__(self, cfg, fixed, k_act, seed, actors: int):
         self.cfg, self.w = cfg, actors
         self.n, self.t_len, self.per = cfg.num_envs, cfg.rollout_steps, cfg.num_envs // actors
         self.fixed = jax.device_get(fixed)
         self.key_data = np.asarray(jax.random.key_data(k_act))
-        self.buf = bridge.RolloutBuffer(self.t_len, self.n, agent.inputs.shape, agent.inputs.dtype)
         self.restarts = 0
         self._ctx = mp.get_context("forkserver")
         pin = cfg.pin_cpus and vector._CAN_PIN
@@ -288,26 +265,23 @@ class ActorActing:
         host_state = jax.device_get(state.replace(opt_state=()))
         for w in range(self.w):
             self._send(w, ("collect", (host_state, update)))
-        buf, episodes, lasts, t_sims = self.buf, [], [], []
+        batches, episodes, t_sims = [], [], []
         for w in range(self.w):
             while True:
                 try:
-                    parts, final_values, last, eps, errors, t_sim = self._recv(w)
+                    batch, eps, said, rebuilt, t_sim = self._recv(w)
                     break
                 except _Died as err:  # a new actor collects its part again
                     self._restart(w, err.args[0])
                     self._send(w, ("collect", (host_state, update)))
-            cols = slice(w * self.per, (w + 1) * self.per)
-            for k in _PARTS:
-                getattr(buf, k)[: self.t_len, cols] = parts[k]
-            buf.final_values[:, cols] = final_values
-            lasts.append(last)
+            batches.append(batch)
             episodes += eps
             t_sims.append(t_sim)
-            self.restarts += len(errors)
-            for e in errors:
-                warnings.warn(f"actor {w}: {e}", stacklevel=2)
-        batch = buf.finish(np.concatenate(lasts))
+            self.restarts += rebuilt
+            for m in said:
+                warnings.warn(f"actor {w}: {m}", stacklevel=2)
+        # Each actor's envs are a contiguous block of the run's: their columns, in order.
+        batch = jax.tree.map(lambda *parts: jnp.concatenate(parts, axis=1), *batches)
         t_sim = float(np.mean(t_sims))
         return Collected(batch, episodes, time.perf_counter() - t0 - t_sim, t_sim)
 
@@ -322,7 +296,20 @@ class ActorActing:
 
 
 def make(cfg, agent, fixed, k_act, seed) -> HostActing | ActorActing:
-    """The run's acting layout: in this process (``cfg.actors == 0``) or in actor processes."""
+    """The run's acting layout: in this process (``cfg.actors == 0``) or in actor processes.
+    ``seed`` is the env seed spec of the first reset."""
     if cfg.actors:
-        return ActorActing(cfg, agent, fixed, k_act, seed, cfg.actors)
-    return HostActing(cfg, agent, fixed, k_act, seed)
+        return ActorActing(cfg, fixed, k_act, seed, cfg.actors)
+    from vrbfn_jax import config as C
+
+    venv = VectorEnv(
+        cfg.env,
+        cfg.num_envs,
+        C.num_workers(cfg),
+        seed=seed,
+        env_kwargs=C.env_kwargs(cfg),
+        pin=cfg.pin_cpus,
+    )
+    return HostActing(
+        venv, agent.policy_step, agent.value_of, agent.inputs, fixed, k_act, cfg.rollout_steps
+    )

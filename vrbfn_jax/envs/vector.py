@@ -39,6 +39,23 @@ def _env_seeds(seed, n: int) -> list[int]:
     return [int(s) for s in np.random.SeedSequence(seed).generate_state(n)]
 
 
+def _seeds(seed, env_seeds, n: int) -> list[int]:
+    """The N per-env seeds: ``env_seeds`` as given, or derived from ``seed``."""
+    if env_seeds is None:
+        return _env_seeds(seed, n)
+    if len(env_seeds) != n:
+        raise ValueError(f"expected {n} env seeds, got {len(env_seeds)}")
+    return [int(s) for s in env_seeds]
+
+
+def report(conn, err: Exception) -> None:
+    """Sends a child's failure to its parent, which raises it (a pipe already gone: nothing)."""
+    try:
+        conn.send(("error", f"{type(err).__name__}: {err}\n{traceback.format_exc()}"))
+    except OSError:
+        pass
+
+
 def _share(cpus: list[int], i: int, n: int) -> list[int]:
     """Part i of n of ``cpus``, in contiguous shares (one CPU each when n > len(cpus))."""
     k = len(cpus)
@@ -235,10 +252,7 @@ def _worker(conn, shm_name, shape, lo, hi, name, kwargs, seeds, threads, cpus):
         if block is not None:
             block.close()
     except Exception as err:  # noqa: BLE001 - report it to the parent, which raises it
-        try:
-            conn.send(("error", f"{type(err).__name__}: {err}\n{traceback.format_exc()}"))
-        except OSError:
-            pass
+        report(conn, err)
     finally:
         del buf
         shm.close()
@@ -253,6 +267,8 @@ class VectorEnv:
       num_envs: N.
       num_workers: worker processes (N must divide evenly); 0 steps everything in this process.
       seed: all env seeds derive from it (``np.random.SeedSequence``).
+      env_seeds: the N per-env seeds themselves, in place of deriving them from ``seed`` (an
+        actor process's share of a run's envs, ``rollout.ActorActing``).
       env_kwargs: keyword arguments for ``gymnasium.make`` (``obs_size``, ``frame_skip``, ...).
       threads: step each worker's envs at once on threads; by default on for the ViZDoom tasks
         (``envs.THREADED``), whose engines run outside the GIL. Results do not depend on it.
@@ -276,6 +292,7 @@ class VectorEnv:
         start_method="forkserver",
         threads=None,
         pin=True,
+        env_seeds=None,
     ):
         import vrbfn_jax.envs as envs
 
@@ -293,7 +310,7 @@ class VectorEnv:
         self.single_action_space = probe.action_space
         probe.close()
         self.obs_shape = (num_envs, *self.single_observation_space.shape)
-        self.seeds = _env_seeds(seed, num_envs)
+        self.seeds = _seeds(seed, env_seeds, num_envs)
         self.restarts = 0
         self._pending = None
         self._last_obs = np.zeros(self.obs_shape, np.uint8)
@@ -372,12 +389,12 @@ class VectorEnv:
 
     # -- API ------------------------------------------------------------------------------------
 
-    def reset(self, seed=None) -> np.ndarray:
+    def reset(self, seed=None, env_seeds=None) -> np.ndarray:
         """Resets every env with its seed. With ``seed`` (an int or a sequence of ints), the
-        per-env seeds are first derived from it anew."""
+        per-env seeds are first derived from it anew; ``env_seeds`` gives them directly."""
         seeds = None
-        if seed is not None:
-            self.seeds = seeds = _env_seeds(seed, self.num_envs)
+        if seed is not None or env_seeds is not None:
+            self.seeds = seeds = _seeds(seed, env_seeds, self.num_envs)
         if self.num_workers == 0:
             self._block.reset(seeds)
         else:
