@@ -1,8 +1,8 @@
 """The numpy-to-JAX bridge: host rollout buffers in, a device :class:`ppo.Batch` out.
 
 Place in the data flow: vector env (numpy, host) -> **bridge** -> jitted act / update (JAX).
-All host-device traffic goes through here, in whole batches: one transfer of frames per env step,
-one transfer of a rollout per update.
+Host-device traffic goes in whole batches: one transfer of a rollout per update, here, and one of
+frames per env step, which the acting loop leaves to its jitted call (``rollout.HostActing``).
 """
 
 from __future__ import annotations

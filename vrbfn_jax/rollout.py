@@ -84,28 +84,31 @@ class HostActing:
     def collect(self, state: ppo.TrainState, update: int) -> Collected:
         policy_step, value_of = self.policy_step, self.value_of
         fixed, buf, obs = self.fixed, self.buf, self.obs
+        # What acting reads: each call flattens the state, and the optimiser's is most of it.
+        state = state.replace(opt_state=())
         t_sim = t_act = 0.0
         episodes = []
         for t in range(self.t_len):
             step = update * self.t_len + t
             t0 = time.perf_counter()
-            # One host transfer for the four outputs, not four synchronising ones.
+            # The frames go in as numpy: the jitted call moves them itself, in the same call.
+            # A separate transfer is one more JAX call per step, and each call's first one
+            # after the engines ran costs about 0.1 ms here (cold caches). One host transfer
+            # for the four outputs, not four synchronising ones.
             action, logp, value, feats = jax.device_get(
-                policy_step(state, fixed, bridge.to_device(obs), self.k_act, np.int32(step))
+                policy_step(state, fixed, obs, self.k_act, np.int32(step))
             )
             t1 = time.perf_counter()
             obs, reward, term, trunc, info = self.venv.step(action)
             t2 = time.perf_counter()
             buf.add(t, feats, action, logp, value, reward, term, trunc)
             if trunc.any():
-                buf.final_values[t] = np.asarray(
-                    value_of(state, fixed, bridge.to_device(info["final_obs"]))
-                )
+                buf.final_values[t] = np.asarray(value_of(state, fixed, info["final_obs"]))
             episodes += [ep for _, ep in info["episodes"]]
             t_act += t1 - t0 + (time.perf_counter() - t2)
             t_sim += t2 - t1
         self.obs = obs
-        batch = buf.finish(np.asarray(value_of(state, fixed, bridge.to_device(obs))))
+        batch = buf.finish(np.asarray(value_of(state, fixed, obs)))
         return Collected(batch, episodes, t_act, t_sim)
 
     def close(self) -> None:
@@ -261,7 +264,7 @@ class ActorActing:
 
     def collect(self, state: ppo.TrainState, update: int) -> Collected:
         t0 = time.perf_counter()
-        # What acting reads; the optimiser's state stays here.
+        # What acting reads (as HostActing); the optimiser's state stays here.
         host_state = jax.device_get(state.replace(opt_state=()))
         for w in range(self.w):
             self._send(w, ("collect", (host_state, update)))
