@@ -150,6 +150,85 @@ def test_feature_order_is_field_major(params):
     np.testing.assert_array_equal(changed, [7 * 3 + 2])
 
 
+@pytest.mark.parametrize(
+    "hw, tile", [((64, 64), 8), ((48, 80), 16), ((120, 160), 8), ((16, 16), 4)]
+)
+@pytest.mark.parametrize("dtype", [np.uint8, np.float32])
+def test_tiled_path_matches_reference_and_dense(params, hw, tile, dtype):
+    h, w = hw
+    m = E.masks(params, h, w)
+    imgs = _images((3, h, w, 3), dtype, seed=h + w + tile)
+    tiled = E.extract_tiled(params, E.tiles(params, m, h, w, tile), imgs)
+    assert tiled.shape == (3, 1002) and tiled.dtype == jnp.float32
+    # Rounding level: the tiles drop less mass than float32 resolves, and the sums go in another
+    # order. On small images (large, sharp fields) both paths sit about 1e-5 from Eq. 2.
+    np.testing.assert_allclose(tiled, E.extract_reference(params, m, imgs), atol=2e-5, rtol=0)
+    np.testing.assert_allclose(tiled, E.extract(params, m, imgs), atol=2e-5, rtol=0)
+
+
+def test_tiles_hold_each_field_where_its_mask_has_weight(params):
+    m = np.asarray(E.masks(params, 64, 64))
+    tl = E.tiles(params, m, 64, 64, 8)
+    assert tl.tile == 8 and tl.num_tiles == 64
+    assert len(tl.groups) == E.TILE_GROUPS
+    # Rebuilt from the tiles, the masks are the dense ones wherever a field is kept, and what is
+    # dropped is below float32's epsilon for every field.
+    rebuilt = np.zeros((334 + 1, 8, 8, 8, 8), np.float32)  # [field (+ padding), ty, tx, r, c]
+    for g in tl.groups:
+        fields = np.asarray(g.fields).reshape(len(g.tiles), -1)
+        for k, tile in enumerate(np.asarray(g.tiles)):
+            ty, tx = divmod(int(tile), 8)
+            rebuilt[fields[k], ty, tx] += np.asarray(g.weights[k]).T.reshape(-1, 8, 8)
+    dense = rebuilt[:334].transpose(0, 1, 3, 2, 4).reshape(334, 64 * 64)
+    kept = dense > 0
+    np.testing.assert_array_equal(dense[kept], m[kept])
+    assert float((m - dense).sum(axis=1).max()) < 1.2e-7
+    # Most fields are small: the products are a fraction of the dense ones, padding included.
+    slots = sum(g.weights.shape[0] * g.weights.shape[2] for g in tl.groups)
+    assert slots / (64 * 334) < 0.5
+
+
+def test_tiled_path_under_user_jit_and_without_recompiling(params):
+    m = E.masks(params, 24, 24)
+    tl = E.tiles(params, m, 24, 24, 8)
+    imgs = _images((4, 24, 24, 3), np.uint8)
+    direct = E.extract_tiled(params, tl, imgs)
+    np.testing.assert_allclose(jax.jit(E.extract_tiled)(params, tl, imgs), direct, atol=1e-6)
+    with compile_log() as compiles:
+        E.extract_tiled(params, tl, _images((4, 24, 24, 3), np.uint8, seed=3))
+    assert compiles == []
+    one = E.extract_tiled(params, tl, imgs[1])  # no batch axis
+    np.testing.assert_allclose(one, direct[1], atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "tile, match",
+    [
+        (7, r"tile must be a positive int that divides the image size 64x64, got 7; allowed"),
+        (0, r"tile must be .* got 0"),
+        (8.0, r"tile must be .* got 8.0"),
+    ],
+)
+def test_bad_tile_raises_clear_error(params, tile, match):
+    with pytest.raises(ValueError, match=match):
+        E.tiles(params, E.masks(params, 64, 64), 64, 64, tile)
+
+
+def test_tiled_path_bad_input_raises_clear_error(params):
+    m = E.masks(params, 64, 64)
+    tl = E.tiles(params, m, 64, 64, 8)
+    with pytest.raises(
+        ValueError, match=r"tiles of 64 8x8 tiles do not cover images of size 32x32"
+    ):
+        E.extract_tiled(params, tl, np.zeros((2, 32, 32, 3), np.uint8))
+    with pytest.raises(ValueError, match=r"4 channels.*C=3"):
+        E.extract_tiled(params, tl, np.zeros((2, 64, 64, 4), np.uint8))
+    with pytest.raises(ValueError, match=r"dtype float64.*allowed: uint8"):
+        E.extract_tiled(params, tl, np.zeros((2, 64, 64, 3), np.float64))
+    with pytest.raises(ValueError, match=r"masks have shape \(334, 1024\)"):
+        E.tiles(params, E.masks(params, 32, 32), 64, 64, 8)
+
+
 def test_no_recompile_on_second_call(params):
     m = E.masks(params, 24, 24)
     E.extract(params, m, _images((5, 24, 24, 3), np.uint8, seed=1))  # warm the cache

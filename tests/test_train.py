@@ -172,6 +172,37 @@ def test_where_the_policy_acts_is_compared_and_old_runs_acted_here():
     assert C.differences(saved, C.to_dict(C.TrainConfig(actors=2))) == ["actors: 0 -> 2"]
 
 
+def test_tiled_extraction_is_compared_and_old_runs_used_the_dense_masks():
+    saved = C.to_dict(C.TrainConfig())
+    del saved["vrbfn"]["tile"]
+    assert C.differences(saved, C.to_dict(C.TrainConfig())) == []
+    tiled = C.TrainConfig(vrbfn=C.VRBFNConfig(tile=8))
+    assert C.differences(saved, C.to_dict(tiled)) == ["vrbfn.tile: 0 -> 8"]
+
+
+def test_a_tiled_run_learns_as_the_dense_one_and_resumes_bit_identically(tmp_path, monkeypatch):
+    """The tiles are part of the checkpointed extractor: an interrupted tiled run resumes to
+    the uninterrupted one's final state. The floats differ from the dense run's, by rounding."""
+    tiled = C.VRBFNConfig(tile=8)
+    dense = T.train(_cfg(tmp_path / "d", eval_episodes=0), log=_quiet, progress=False)
+    plain = T.train(_cfg(tmp_path / "a", eval_episodes=0, vrbfn=tiled), log=_quiet, progress=False)
+    cfg = _cfg(tmp_path / "b", eval_episodes=0, vrbfn=tiled)
+    monkeypatch.setenv("VRBFN_FAULT", "sigint@4")  # at a checkpoint: no extra env reset
+    assert T.train(cfg, log=_quiet, progress=False).status == "interrupted"
+    monkeypatch.delenv("VRBFN_FAULT")
+    assert T.train(cfg, log=_quiet, progress=False).status == "finished"
+    final = _final_params(plain.path, cfg)[0]
+    chex.assert_trees_all_equal(final, _final_params(rundir.run_path(cfg), cfg)[0])
+    assert _numbers(rundir.read_metrics(plain.path)) == _numbers(
+        rundir.read_metrics(rundir.run_path(cfg))
+    )
+    base = _final_params(dense.path, _cfg(tmp_path / "d", eval_episodes=0))[0]
+    w_tiled = np.asarray(final.actor_params["params"]["Dense_0"]["kernel"])
+    w_dense = np.asarray(base.actor_params["params"]["Dense_0"]["kernel"])
+    assert not np.array_equal(w_tiled, w_dense)
+    np.testing.assert_allclose(w_tiled, w_dense, atol=1e-3)
+
+
 def test_only_the_methods_own_section_is_compared():
     saved = C.to_dict(C.TrainConfig(method="vrbfn"))
     other_auto = C.TrainConfig(method="vrbfn", auto=C.AutoConfig(epochs=3, plateau=0.0))
@@ -282,6 +313,7 @@ def test_simulator_killed_mid_run_is_restarted_and_logged(tmp_path, monkeypatch)
         (["--eval-policy", "max"], "valid: greedy, sample"),
         (["--method", "auto", "--auto.plateau", "1"], "auto.plateau must be in [0, 1), got 1.0"),
         (["--actors", "3"], "actors=3 must be 0 or divide num_envs=8"),
+        (["--vrbfn.tile", "7"], "vrbfn.tile=7 must be 0 (dense masks) or divide obs_size=64"),
     ],
 )
 def test_bad_arguments_exit_2_with_one_line(args, match, capsys):

@@ -33,6 +33,12 @@ class VRBFNConfig:
     """Largest spatial standard deviation (paper: 0.1)."""
     sigma_z: float = 0.1
     """Intensity width of each colour RBF (paper: 0.1)."""
+    tile: int = 0
+    """0: the dense masks (``extract.extract``; every committed run). T > 0: the masks cut into
+    T x T-pixel tiles, each field computed only where its mask has weight
+    (``extract.extract_tiled``): the same features to float32 rounding, faster when acting on
+    a few frames per core (``--actors``). It must divide obs_size. Floats differ from 0, so a
+    run does not repeat a tile=0 run bit for bit."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -199,6 +205,13 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         )
     if cfg.obs_size < 8:
         raise ConfigError(f"obs_size must be >= 8, got {cfg.obs_size}")
+    tile = cfg.vrbfn.tile
+    if cfg.method == "vrbfn" and (tile < 0 or (tile and cfg.obs_size % tile)):
+        allowed = [t for t in range(1, cfg.obs_size + 1) if not cfg.obs_size % t]
+        raise ConfigError(
+            f"vrbfn.tile={tile} must be 0 (dense masks) or divide obs_size={cfg.obs_size}: "
+            f"one of {allowed}"
+        )
     if cfg.method in ("cnn", "cnn_auto", "cnn_rdm", "auto") and cfg.obs_size < 36:
         raise ConfigError(f"METHOD={cfg.method} needs obs_size >= 36, got {cfg.obs_size}")
     if cfg.method == "auto":
@@ -257,7 +270,7 @@ def to_dict(cfg) -> dict:
 NOT_COMPARED = ("runs", "overwrite", "eval_episodes", "eval_policy", "num_workers", "pin_cpus")
 # Fields added since runs were first saved, with the value that a saved config without them
 # ran with: such a run is the same run, not a different config.
-ADDED = {"actors": 0}
+ADDED = {"actors": 0, "vrbfn.tile": 0}
 # Each method's own settings: another method's section does not change what a run computes, so a
 # run is not refused for it (a new auto.* default must not orphan every vrbfn run).
 SECTIONS = {"vrbfn": "vrbfn", "cnn": "cnn", "cnn_auto": "cnn", "cnn_rdm": "cnn"}
@@ -274,7 +287,7 @@ def differences(saved: dict, current: dict, prefix: str = "") -> list[str]:
     for key in sorted(set(saved) | set(current)):
         if not prefix and (key in NOT_COMPARED or key in unused):
             continue
-        a, b = saved.get(key, ADDED.get(key) if not prefix else None), current.get(key)
+        a, b = saved.get(key, ADDED.get(prefix + key)), current.get(key)
         if isinstance(a, dict) and isinstance(b, dict):
             out += differences(a, b, f"{prefix}{key}.")
         elif a != b:

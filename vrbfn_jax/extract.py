@@ -9,6 +9,8 @@ for one image size) plus pure functions::
     m      = masks(params, height, width)            # float32[N, H*W], each row sums to 1
     feats  = extract(params, m, images)              # float32[..., N*C], values in [0, 1]
     ref    = extract_reference(params, m, images)    # direct Eq. 2, the slow reference
+    tl     = tiles(params, m, height, width, tile=8) # Tiles: each field on its own tiles only
+    fast   = extract_tiled(params, tl, images)       # = feats to float32 rounding, fewer FLOPs
 
 Pixel (row r, column c) of an H x W image sits at x = (c + 0.5)/W, y = (r + 0.5)/H, so a field
 covers the same part of the scene at every resolution (the paper's Table 4 relies on this).
@@ -17,6 +19,7 @@ covers the same part of the scene at every resolution (the paper's Table 4 relie
 from __future__ import annotations
 
 import functools
+import math
 from typing import NamedTuple
 
 import flax.linen as nn
@@ -30,6 +33,10 @@ __all__ = [
     "masks",
     "extract",
     "extract_reference",
+    "Tiles",
+    "TileGroup",
+    "tiles",
+    "extract_tiled",
     "VRBFN",
     "num_features",
     "field_geometry",
@@ -235,11 +242,16 @@ def _extract(params: RBFParams, m: jax.Array, images: jax.Array) -> jax.Array:
     # S and S^2 share one GEMM: [B, P, 2C] x [N, P] -> [B, N, 2C].
     s_cat = jnp.concatenate([s, s * s], axis=-1)
     moments = jnp.einsum("bpk,np->bnk", s_cat, m, precision=jax.lax.Precision.HIGHEST)
+    return _activations(params, moments).reshape(*lead, -1)
+
+
+def _activations(params: RBFParams, moments: jax.Array) -> jax.Array:
+    """Eq. 2 from the masked moments [B, N, 2C] (sum_p G^.S, then sum_p G^.S^2): [B, N, C]."""
+    c = params.mu_z.shape[1]
     mean, sq = moments[..., :c], moments[..., c:]
     mu = params.mu_z
     var = jnp.maximum(sq - 2.0 * mu * mean + mu * mu, 0.0)  # rounding can push it below 0
-    h_act = jnp.exp(-var / (2.0 * params.sigma_z**2))
-    return h_act.reshape(*lead, -1)
+    return jnp.exp(-var / (2.0 * params.sigma_z**2))
 
 
 def extract(params: RBFParams, m: jax.Array, images) -> jax.Array:
@@ -259,6 +271,164 @@ def extract(params: RBFParams, m: jax.Array, images) -> jax.Array:
     """
     _check_inputs(params, m, images)
     return _extract(params, m, images)
+
+
+# ----------------------------------------------------------------------------------------------
+# The tiled path: each field computed only on the tiles where its mask has weight (the paper's
+# sparsity argument, made fast). Most fields are small: at 64x64 with 8x8 tiles a field has mass
+# above TILE_MASS_EPS on about a quarter of the tiles, so the products shrink about 3x.
+
+# A field is left out of a tile where its mask's mass there is below this. A field then loses at
+# most (tiles x 1e-9) of its unit mass, below float32's epsilon (1.2e-7): the features agree with
+# the dense path to rounding.
+TILE_MASS_EPS = 1e-9
+# Tiles are grouped by how many fields they hold, each group padded to its largest: more groups
+# pad less but issue more products. 4 was fastest at 64x64 and 128x128 here.
+TILE_GROUPS = 4
+
+
+class TileGroup(NamedTuple):
+    """G tiles that hold at most F fields each.
+
+    Attributes:
+      tiles: int32[G], the tiles (row-major over the grid of tiles).
+      weights: float32[G, T*T, F], each tile's fields' mask values on its pixels (row-major
+        within the tile); zero past the tile's own fields.
+      fields: int32[G*F], the field of each (tile, slot); N (no field) past a tile's own.
+    """
+
+    tiles: jax.Array
+    weights: jax.Array
+    fields: jax.Array
+
+
+class Tiles(NamedTuple):
+    """The masks cut into T x T tiles, for :func:`extract_tiled` (from :func:`tiles`)."""
+
+    groups: tuple[TileGroup, ...]
+
+    @property
+    def tile(self) -> int:
+        return math.isqrt(int(self.groups[0].weights.shape[1]))
+
+    @property
+    def num_tiles(self) -> int:
+        return sum(int(g.tiles.shape[0]) for g in self.groups)
+
+
+def tiles(params: RBFParams, m, height: int, width: int, tile: int = 8) -> Tiles:
+    """The masks ``m`` cut into ``tile`` x ``tile`` tiles, each field kept on the tiles where its
+    mass exceeds :data:`TILE_MASS_EPS`. Built once on the host (the fields are fixed).
+
+    Args:
+      params: RBFParams with N fields.
+      m: float32[N, H*W], the masks from ``masks(params, height, width)``.
+      height, width: the image size; ``tile`` must divide both.
+      tile: the tile's side in pixels.
+
+    Returns:
+      Tiles for :func:`extract_tiled` on images of this size.
+
+    Raises:
+      ValueError: on a tile that does not divide the image, or masks of another size.
+    """
+    height, width = _check_size(height, width)
+    if (
+        isinstance(tile, bool)
+        or not isinstance(tile, int | np.integer)
+        or tile < 1
+        or height % tile
+        or width % tile
+    ):
+        allowed = [t for t in range(1, min(height, width) + 1) if not height % t + width % t]
+        raise ValueError(
+            f"tile must be a positive int that divides the image size {height}x{width}, "
+            f"got {tile!r}; allowed: {allowed}"
+        )
+    n, t = params.num_fields, int(tile)
+    m = np.asarray(m, np.float32)
+    if m.shape != (n, height * width):
+        raise ValueError(
+            f"masks have shape {m.shape} but {n} fields on {height}x{width} images need "
+            f"({n}, {height * width}); compute them with masks(params, {height}, {width})"
+        )
+    gy, gx = height // t, width // t
+    per_tile = m.reshape(n, gy, t, gx, t).transpose(1, 3, 0, 2, 4).reshape(gy * gx, n, t * t)
+    keep = per_tile.sum(axis=-1) > TILE_MASS_EPS  # [tiles, N]
+    count = keep.sum(axis=1)
+    groups = []
+    for part in np.array_split(np.argsort(count, kind="stable"), min(TILE_GROUPS, gy * gx)):
+        f = max(1, int(count[part].max()))
+        w = np.zeros((len(part), t * t, f), np.float32)
+        fields = np.full((len(part), f), n, np.int32)
+        for j, k in enumerate(part):
+            idx = np.flatnonzero(keep[k])
+            w[j, :, : len(idx)] = per_tile[k, idx].T
+            fields[j, : len(idx)] = idx
+        groups.append(
+            TileGroup(jnp.asarray(part, jnp.int32), jnp.asarray(w), jnp.asarray(fields.reshape(-1)))
+        )
+    return Tiles(tuple(groups))
+
+
+def _check_tiled_inputs(params: RBFParams, tl: Tiles, images) -> None:
+    shape = tuple(images.shape)
+    if len(shape) < 3:
+        raise ValueError(
+            f"images must have shape [..., H, W, C] (rank >= 3), "
+            f"got shape {shape} (rank {len(shape)})"
+        )
+    h, w, t = shape[-3], shape[-2], tl.tile
+    if h % t or w % t or (h // t) * (w // t) != tl.num_tiles:
+        raise ValueError(
+            f"tiles of {tl.num_tiles} {t}x{t} tiles do not cover images of size {h}x{w}; "
+            f"compute them with tiles(params, masks(params, {h}, {w}), {h}, {w}, tile)"
+        )
+    # The rest as for the dense path, against the masks' shape that these tiles stand for.
+    _check_inputs(params, jax.ShapeDtypeStruct((params.num_fields, h * w), jnp.float32), images)
+
+
+@jax.jit
+def _extract_tiled(params: RBFParams, tl: Tiles, images: jax.Array) -> jax.Array:
+    lead = images.shape[:-3]
+    h, w, c = images.shape[-3:]
+    t, n = tl.tile, params.mu_xy.shape[0]
+    b = math.prod(lead)
+    gy, gx = h // t, w // t
+    # uint8 frames stay integers here (0..255 and their squares are exact in float32); the
+    # 1/255 goes on the N*2C moments instead of on every pixel.
+    u = images.reshape(b, gy, t, gx, t, c).transpose(1, 3, 2, 4, 0, 5).astype(jnp.float32)
+    s = jnp.concatenate([u, u * u], axis=-1).reshape(gy * gx, t * t, b * 2 * c)  # [tiles, p, q]
+    parts = [
+        jnp.einsum("gpq,gpf->gfq", s[g.tiles], g.weights, precision=jax.lax.Precision.HIGHEST)
+        for g in tl.groups
+    ]
+    parts = jnp.concatenate([p.reshape(-1, b * 2 * c) for p in parts])
+    fields = jnp.concatenate([g.fields for g in tl.groups])
+    moments = jax.ops.segment_sum(parts, fields, num_segments=n + 1)[:n]  # slot N: padding
+    moments = moments.reshape(n, b, 2 * c).transpose(1, 0, 2)  # [B, N, 2C]
+    if images.dtype == jnp.uint8:
+        moments = moments * jnp.repeat(jnp.float32([1 / 255, 1 / 255**2]), c)
+    return _activations(params, moments).reshape(*lead, -1)
+
+
+def extract_tiled(params: RBFParams, tl: Tiles, images) -> jax.Array:
+    """VRBFN features (Eq. 2) through the tiled masks: :func:`extract`'s result to float32
+    rounding (``tests/test_extract.py``), with about 3x fewer multiply-adds at 64x64.
+
+    Args:
+      params: RBFParams with N fields and C channels.
+      tl: the :class:`Tiles` from ``tiles(params, masks(params, H, W), H, W, tile)``.
+      images: uint8[..., H, W, C] or float[..., H, W, C] in [0, 1], any leading batch axes.
+
+    Returns:
+      float32[..., N*C] in [0, 1], field-major, as :func:`extract`.
+
+    Raises:
+      ValueError: on a wrong rank, channel count, dtype, or tiles of another image size.
+    """
+    _check_tiled_inputs(params, tl, images)
+    return _extract_tiled(params, tl, images)
 
 
 def select(params: RBFParams, m: jax.Array, fields) -> tuple[RBFParams, jax.Array]:

@@ -76,9 +76,14 @@ def vrbfn(cfg) -> Method:
             sigma_xy_range=(cfg.sigma_xy_min, cfg.sigma_xy_max),
             sigma_z=cfg.sigma_z,
         )
-        return {"rbf": rbf, "masks": extract.masks(rbf, h, w)}
+        m = extract.masks(rbf, h, w)
+        if cfg.tile:
+            return {"rbf": rbf, "masks": m, "tiles": extract.tiles(rbf, m, h, w, cfg.tile)}
+        return {"rbf": rbf, "masks": m}
 
     def features(fixed: dict, frames: jax.Array) -> jax.Array:
+        if "tiles" in fixed:
+            return extract.extract_tiled(fixed["rbf"], fixed["tiles"], frames)
         return extract.extract(fixed["rbf"], fixed["masks"], frames)
 
     return Method("vrbfn", init, features)
