@@ -5,6 +5,7 @@ Both train on hgs for the same number of env steps from a fresh process, with no
 - ours: ``python -m experiments.train --env hgs --steps N --eval-episodes 0`` (VRBFN-PPO, the
   defaults of ``make exp``: 8 envs stepped in-process, acting here);
 - ours with actors: the same with ``--actors 2`` (acting in 2 actor processes);
+- ours with actors and tiles: that with ``--vrbfn.tile 8`` too (the tiled masks);
 - SB3: ``PPO("CnnPolicy")`` (PyTorch on the CPU, NatureCNN) on 8 ``SubprocVecEnv`` copies of our
   own hgs env, so the same 64 x 64 frames (HUD drawn), frame skip and paper reward; CleanRL's
   Atari settings (128 steps per env, 4 epochs, minibatches of 256, lr 2.5e-4).
@@ -84,6 +85,11 @@ def commands(steps: int, runs: str) -> dict[str, list[str]]:
             *(py, "-m", "experiments.train", "--env", "hgs", "--steps", str(steps)),
             *("--eval-episodes", "0", "--runs", runs, "--overwrite", "--actors", "2"),
         ],
+        "ours_actors_tiled": [
+            *(py, "-m", "experiments.train", "--env", "hgs", "--steps", str(steps)),
+            *("--eval-episodes", "0", "--runs", runs, "--overwrite", "--actors", "2"),
+            *("--vrbfn.tile", "8"),
+        ],
         "sb3": [py, "-m", "experiments.bench_peers", "--sb3", "--steps", str(steps)],
     }
 
@@ -118,6 +124,7 @@ def main(argv=None) -> int:
         "steps_per_s": {k: round(args.steps / v, 1) for k, v in med.items()},
         "ratio_sb3_to_ours": round(med["sb3"] / med["ours"], 2),
         "ratio_sb3_to_ours_actors": round(med["sb3"] / med["ours_actors"], 2),
+        "ratio_sb3_to_ours_actors_tiled": round(med["sb3"] / med["ours_actors_tiled"], 2),
         "target_ratio": ">= 4",
     }
     cmd = f"python -m experiments.bench_peers --steps {args.steps} --rounds {args.rounds}"

@@ -2,8 +2,8 @@
 
 Runs ``vrbfn_jax.train`` for a fixed number of steps (no evaluation) in scratch run directories,
 in the trainer's default mode, with the env threads unpinned (``--no-pin-cpus``, the mode before
-issue 11), with 2 worker processes, and acting in 2 actor processes (``--actors 2``),
-alternated. From the metrics it
+issue 11), with 2 worker processes, acting in 2 actor processes (``--actors 2``), and (vrbfn)
+that with the tiled masks (``--vrbfn.tile 8``), alternated. From the metrics it
 reports simulation, acting (of which extraction, timed apart on the same batch size) and
 learning. The bare-engine throughput (a ``DoomGame`` loop with the same settings, one process
 per core) is measured in the same run as the baseline. Writes ``results/bench_train.json``.
@@ -32,6 +32,7 @@ from vrbfn_jax.train import train
 
 # The bare-engine baseline: a DoomGame loop in one process per core.
 BARE_PROCESSES = 2
+TILE = 8  # vrbfn.tile of the actors_tiled mode
 
 
 def _run(cfg):
@@ -60,6 +61,24 @@ def _combine(runs):
     }
 
 
+def _tiled_figures(res, sps, bare) -> dict:
+    if "actors_tiled" not in res:
+        return {}
+    r = res["actors_tiled"]
+    sps_tiled = r["steps"] / r["loop_s"]
+    return {
+        "actors_tiled_steps_per_s": round(sps_tiled, 1),
+        "actors_tiled_to_default": round(sps_tiled / sps, 3),
+        "actors_tiled_to_actors": round(
+            sps_tiled / (res["actors"]["steps"] / res["actors"]["loop_s"]), 3
+        ),
+        "actors_tiled_time_share": {
+            k: round(r[k] / r["loop_s"], 3) for k in ("sim", "act", "learn")
+        },
+        "actors_tiled_ratio_to_bare_engine": round(sps_tiled / bare, 3),
+    }
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=51_200, help="steps per run")
@@ -84,6 +103,9 @@ def main(argv=None):
         "workers": dataclasses.replace(cfg, num_workers=BARE_PROCESSES),
         "actors": dataclasses.replace(cfg, actors=BARE_PROCESSES),
     }
+    if cfg.method == "vrbfn":  # and the tiled masks, which pay on one core's few frames
+        tiled = dataclasses.replace(cfg.vrbfn, tile=TILE)
+        modes["actors_tiled"] = dataclasses.replace(modes["actors"], vrbfn=tiled)
     timed = {m: [] for m in modes}
     for _ in range(args.rounds):
         for mode, mcfg in modes.items():
@@ -145,6 +167,7 @@ def main(argv=None):
         "bare_engine_steps_per_s": round(bare, 1),
         "ratio_to_bare_engine": round(sps / bare, 3),
         "actors_ratio_to_bare_engine": round(sps_actors / bare, 3),
+        **_tiled_figures(res, sps, bare),
         "target": "issue 11: ratio_to_bare_engine >= 0.30",
     }
     print(
@@ -165,6 +188,12 @@ def main(argv=None):
         f"(actors / default = {figures['actors_to_default']}, "
         f"ratio to bare {figures['actors_ratio_to_bare_engine']})"
     )
+    if "actors_tiled" in res:
+        print(
+            f"  actors, tile {TILE}   {figures['actors_tiled_steps_per_s']:8.0f} env-steps/s  "
+            f"(/ default = {figures['actors_tiled_to_default']}, ratio to bare "
+            f"{figures['actors_tiled_ratio_to_bare_engine']})"
+        )
     print(f"  bare engine       {bare:8.0f} env-steps/s  (ratio {figures['ratio_to_bare_engine']})")
     for k, v in figures["time_share"].items():
         print(f"  {k:<17} {100 * v:7.1f} %")
