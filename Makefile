@@ -14,6 +14,7 @@ STEPS         ?= 1000000
 EVAL_EPISODES ?= 1000
 RUNS          ?= runs
 ACTORS        ?= 0
+TILE          ?= 0
 
 ENVS          ?= $(ENV)
 METHODS       ?= $(METHOD)
@@ -59,7 +60,8 @@ test: $(STAMP)
 
 exp: $(STAMP)
 	$(PY) -m experiments.train --env $(ENV) --seed $(SEED) --method $(METHOD) \
-	    --steps $(STEPS) --eval-episodes $(EVAL_EPISODES) --runs $(RUNS) --actors $(ACTORS)
+	    --steps $(STEPS) --eval-episodes $(EVAL_EPISODES) --runs $(RUNS) --actors $(ACTORS) \
+	    --vrbfn.tile $(TILE)
 
 # A grid of runs on Ray (a local cluster, or RAY_ADDRESS's); TRAIN_ARGS go to every cell.
 sweep: $(STAMP)
