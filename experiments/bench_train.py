@@ -73,7 +73,8 @@ def _tiled_figures(res, sps, bare) -> dict:
             sps_tiled / (res["actors"]["steps"] / res["actors"]["loop_s"]), 3
         ),
         "actors_tiled_time_share": {
-            k: round(r[k] / r["loop_s"], 3) for k in ("sim", "act", "learn")
+            name: round(r[k] / r["loop_s"], 3)
+            for name, k in (("simulation", "sim"), ("acting", "act"), ("learning", "learn"))
         },
         "actors_tiled_ratio_to_bare_engine": round(sps_tiled / bare, 3),
     }
