@@ -91,10 +91,10 @@ class HostActing:
         for t in range(self.t_len):
             step = update * self.t_len + t
             t0 = time.perf_counter()
-            # The frames go in as numpy: the jitted call moves them itself, in the same call.
-            # A separate transfer is one more JAX call per step, and each call's first one
-            # after the engines ran costs about 0.1 ms here (cold caches). One host transfer
-            # for the four outputs, not four synchronising ones.
+            # The frames go in as numpy, moved by the jitted call itself: a transfer of their
+            # own would be one more JAX call per step, and the first JAX call after the engines
+            # ran costs about 0.1 ms here (cold caches). One host transfer for the four
+            # outputs, not four synchronising ones.
             action, logp, value, feats = jax.device_get(
                 policy_step(state, fixed, obs, self.k_act, np.int32(step))
             )
