@@ -61,25 +61,6 @@ def _combine(runs):
     }
 
 
-def _tiled_figures(res, sps, bare) -> dict:
-    if "actors_tiled" not in res:
-        return {}
-    r = res["actors_tiled"]
-    sps_tiled = r["steps"] / r["loop_s"]
-    return {
-        "actors_tiled_steps_per_s": round(sps_tiled, 1),
-        "actors_tiled_to_default": round(sps_tiled / sps, 3),
-        "actors_tiled_to_actors": round(
-            sps_tiled / (res["actors"]["steps"] / res["actors"]["loop_s"]), 3
-        ),
-        "actors_tiled_time_share": {
-            name: round(r[k] / r["loop_s"], 3)
-            for name, k in (("simulation", "sim"), ("acting", "act"), ("learning", "learn"))
-        },
-        "actors_tiled_ratio_to_bare_engine": round(sps_tiled / bare, 3),
-    }
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=51_200, help="steps per run")
@@ -139,6 +120,17 @@ def main(argv=None):
         "acting": share(r, "act"),
         "learning": share(r, "learn"),
     }
+    tiled = {}
+    if "actors_tiled" in res:
+        r = res["actors_tiled"]
+        sps_tiled = r["steps"] / r["loop_s"]
+        tiled = {
+            "actors_tiled_steps_per_s": round(sps_tiled, 1),
+            "actors_tiled_to_default": round(sps_tiled / sps, 3),
+            "actors_tiled_to_actors": round(sps_tiled / sps_actors, 3),
+            "actors_tiled_time_share": split(r),
+            "actors_tiled_ratio_to_bare_engine": round(sps_tiled / bare, 3),
+        }
     figures = {
         "settings": {
             "env": cfg.env,
@@ -168,7 +160,7 @@ def main(argv=None):
         "bare_engine_steps_per_s": round(bare, 1),
         "ratio_to_bare_engine": round(sps / bare, 3),
         "actors_ratio_to_bare_engine": round(sps_actors / bare, 3),
-        **_tiled_figures(res, sps, bare),
+        **tiled,
         "target": "issue 11: ratio_to_bare_engine >= 0.30",
     }
     print(
@@ -189,7 +181,7 @@ def main(argv=None):
         f"(actors / default = {figures['actors_to_default']}, "
         f"ratio to bare {figures['actors_ratio_to_bare_engine']})"
     )
-    if "actors_tiled" in res:
+    if tiled:
         print(
             f"  actors, tile {TILE}   {figures['actors_tiled_steps_per_s']:8.0f} env-steps/s  "
             f"(/ default = {figures['actors_tiled_to_default']}, ratio to bare "

@@ -2,21 +2,16 @@
 
 Place in the data flow: vector env (numpy, host) -> **bridge** -> jitted act / update (JAX).
 Host-device traffic goes in whole batches: one transfer of a rollout per update, here, and one of
-frames per env step, which the acting loop leaves to its jitted call (``rollout.HostActing``).
+frames (uint8, 4x less to move than floats) per env step, which the acting loop leaves to its
+jitted call (``rollout.HostActing``).
 """
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 from vrbfn_jax import ppo
-
-
-def to_device(frames: np.ndarray) -> jax.Array:
-    """uint8[N, H, W, C] host frames -> a device array (uint8 stays uint8: 4x less to move)."""
-    return jnp.asarray(frames)
 
 
 class RolloutBuffer:

@@ -114,6 +114,12 @@ class TrainState:
     """The trainable encoder's Flax params; ``{}`` when the features arrive extracted."""
 
 
+def for_acting(state: TrainState) -> TrainState:
+    """``state`` without the optimiser's, which is most of its leaves: all that acting reads.
+    Each jitted acting call flattens its state, and an actor process is sent it per rollout."""
+    return state.replace(opt_state=())
+
+
 @flax.struct.dataclass
 class Batch:
     """One rollout of T steps from B envs. ``obs`` are the features the heads consume.

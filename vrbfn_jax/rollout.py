@@ -84,8 +84,7 @@ class HostActing:
     def collect(self, state: ppo.TrainState, update: int) -> Collected:
         policy_step, value_of = self.policy_step, self.value_of
         fixed, buf, obs = self.fixed, self.buf, self.obs
-        # What acting reads: each call flattens the state, and the optimiser's is most of it.
-        state = state.replace(opt_state=())
+        state = ppo.for_acting(state)
         t_sim = t_act = 0.0
         episodes = []
         for t in range(self.t_len):
@@ -264,8 +263,7 @@ class ActorActing:
 
     def collect(self, state: ppo.TrainState, update: int) -> Collected:
         t0 = time.perf_counter()
-        # What acting reads (as HostActing); the optimiser's state stays here.
-        host_state = jax.device_get(state.replace(opt_state=()))
+        host_state = jax.device_get(ppo.for_acting(state))
         for w in range(self.w):
             self._send(w, ("collect", (host_state, update)))
         batches, episodes, t_sims = [], [], []

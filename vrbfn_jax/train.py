@@ -31,8 +31,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vrbfn_jax import bridge, evaluate, methods, ppo, rollout, rundir
 from vrbfn_jax import config as C
+from vrbfn_jax import evaluate, methods, ppo, rollout, rundir
 from vrbfn_jax import networks as nets
 from vrbfn_jax.envs.vector import VectorEnv
 
@@ -277,12 +277,13 @@ def run_eval(
     instead of each frame (the studies' corrupted observations); ``env_kwargs``, if given,
     replace the run's (the studies' other renderings). Training's envs are the default."""
     k_eval = jax.random.fold_in(key, 2)
+    # As in training's acting loop (rollout.HostActing): numpy frames straight into the call,
+    # and the state that acting reads, which is also the one training's policy_step compiled for.
+    state = ppo.for_acting(state)
     if cfg.eval_policy == "greedy":
-        act = lambda frames, t: agent.greedy_step(state, fixed, bridge.to_device(frames))
+        act = lambda frames, t: agent.greedy_step(state, fixed, frames)
     else:
-        act = lambda frames, t: agent.policy_step(
-            state, fixed, bridge.to_device(frames), k_eval, jnp.int32(t)
-        )[0]
+        act = lambda frames, t: agent.policy_step(state, fixed, frames, k_eval, jnp.int32(t))[0]
     policy = act if see is None else (lambda frames, t: act(see(frames, t), t))
     return _test_episodes(cfg, policy, env_kwargs)
 
