@@ -21,6 +21,9 @@ METHODS       ?= $(METHOD)
 SEEDS         ?= $(SEED)
 CPUS_PER_CELL ?= 2
 
+# Every result records the command line as typed (vrbfn_jax/record.py reads it from here).
+export VRBFN_COMMAND := $(strip make $(MAKECMDGOALS) $(MAKEOVERRIDES))
+
 .PHONY: install test exp sweep tables bench bench-peers install-gpu tensorboard lab lint format notebooks lock clean
 
 install: $(STAMP)

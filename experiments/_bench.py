@@ -1,18 +1,15 @@
-"""Timing helpers shared by the benchmarks, and the record written beside each result."""
+"""Timing helpers shared by the benchmarks, and how each writes its result with its record."""
 
 from __future__ import annotations
 
-import datetime
-import json
-import platform
-import subprocess
+import dataclasses
 import time
 from collections.abc import Callable
 from pathlib import Path
 
 import jax
 
-from vrbfn_jax import rundir
+from vrbfn_jax import record
 
 RESULTS = Path(__file__).resolve().parent.parent / "results"
 
@@ -47,53 +44,14 @@ def time_interleaved(
     return {k: sorted(v)[len(v) // 2] for k, v in times.items()}
 
 
-def git_commit() -> str:
-    try:
-        out = subprocess.run(
-            ["git", "rev-parse", "HEAD"],
-            capture_output=True,
-            text=True,
-            check=True,
-            cwd=Path(__file__).parent,
-        )
-        # Code only: a benchmark rewrites results/ itself, which must not mark the next dirty.
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no", "--", ".", ":!results"],
-            capture_output=True,
-            text=True,
-            cwd=RESULTS.parent,
-        ).stdout.strip()
-        return out.stdout.strip() + ("-dirty" if dirty else "")
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
-# The commit whose code runs, taken when the benchmark starts (it imports this module), not when
+# The record of the benchmark that runs, begun when it starts (it imports this module), not when
 # it writes its result minutes later.
-_COMMIT_AT_START = git_commit()
+_STAMP = record.begin()
 
 
-def machine() -> dict:
-    return {
-        **rundir.machine(),
-        "processor": platform.processor() or platform.machine(),
-        "jax_devices": [str(d) for d in jax.devices()],
-    }
-
-
-def write_result(name: str, figures: dict, command: str, wall_s: float) -> Path:
-    """Writes ``results/<name>.json`` with the figures and how they were obtained."""
+def write_result(name: str, figures: dict, command: str) -> Path:
+    """Writes ``results/<name>.json``: the figures and their record, ``command`` being the
+    ``python -m`` command, every option spelled out, that repeats them."""
     RESULTS.mkdir(exist_ok=True)
-    record = {
-        "command": command,
-        "commit": _COMMIT_AT_START,
-        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-        "wall_s": round(wall_s, 2),
-        "machine": machine(),
-    }
-    if clash := set(record) & set(figures):  # a figure must not hide how it was obtained
-        raise ValueError(f"figures use the record's own keys: {sorted(clash)}")
-    record |= figures
-    path = RESULTS / f"{name}.json"
-    path.write_text(json.dumps(record, indent=2) + "\n")
-    return path
+    stamp = dataclasses.replace(_STAMP, python=command)
+    return record.write_json(RESULTS / f"{name}.json", figures, stamp)

@@ -1,18 +1,17 @@
 """What every study command shares: it locates a trained run with ``experiments.train``'s flags,
-takes its own after ``--``, and writes ``study_<name>.json`` into the run directory with the
-command, commit and date."""
+takes its own after ``--``, and writes ``study_<name>.json`` into the run directory with its record
+(``vrbfn_jax.record``)."""
 
 from __future__ import annotations
 
 import argparse
-import datetime
-import json
 import sys
 from collections.abc import Callable
 
 from experiments.train import parse
 from vrbfn_jax import config as C
-from vrbfn_jax import rundir
+from vrbfn_jax import record, rundir
+from vrbfn_jax import train as T
 
 
 def main(
@@ -25,6 +24,7 @@ def main(
     """``study(cfg, own_flags, log) -> record`` for the run that ``argv`` names. Exit status 0,
     or 2 with one line for a bad flag, a missing or unfinished run (a ConfigError)."""
     argv = sys.argv[1:] if argv is None else argv
+    record.invoked(f"experiments.study_{name}", argv)
     i = argv.index("--") if "--" in argv else len(argv)
     own = argparse.ArgumentParser(prog=f"study_{name} ... --", add_help=False, exit_on_error=False)
     flags(own)
@@ -34,21 +34,16 @@ def main(
             args = own.parse_args(argv[i + 1 :])
         except (argparse.ArgumentError, SystemExit) as err:
             raise C.ConfigError(f"after --: {err}") from None
-        # The commit whose code runs: taken before a study of many minutes, not after it.
-        commit = rundir._git_commit()
-        record = study(cfg, args, lambda m: print(m, flush=True))
+        # The code that runs, taken before a study of many minutes, not after it.
+        stamp = record.begin()
+        log = lambda m: print(m, flush=True)  # noqa: E731
+        with T.hold_trained(cfg, log):
+            result = study(cfg, args, log)
+            out = record.write_json(
+                rundir.run_path(cfg) / f"study_{name}.json", {"study": name, **result}, stamp
+            )
     except C.ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    record = {
-        "command": " ".join([f"python -m experiments.study_{name}", *argv]),
-        "commit": commit,
-        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-        "machine": rundir.machine(),
-        "study": name,
-        **record,
-    }
-    out = rundir.run_path(cfg) / f"study_{name}.json"
-    out.write_text(json.dumps(record, indent=2) + "\n")
     print(f"wrote {out}")
     return 0

@@ -38,14 +38,17 @@ class AggregateConfig:
 
 
 def build(cfg: AggregateConfig, argv: list[str]) -> list[Path]:
-    from vrbfn_jax import rundir
+    from vrbfn_jax import record
 
     runs = tables.find_runs(cfg.roots)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
+    # Tables are derived from the records of their runs, not results of their own: they name
+    # the command and the commit only, so that the same runs rebuild them byte for byte.
+    commit, dirty = record.code_version()
     stamp = {
         "command": " ".join(["python -m experiments.aggregate", *argv]),
-        "commit": rundir._git_commit(),
+        "commit": commit + ("-dirty" if dirty else ""),
     }
     suffix = "" if cfg.policy == "greedy" else f"_{cfg.policy}"
     made = f"Made by `{stamp['command']}` at `{stamp['commit']}` from {len(runs)} run directories."

@@ -211,7 +211,6 @@ def main(argv=None):
     ap.add_argument("--envs", type=int, default=8)
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args(argv)
-    t_start = time.perf_counter()
     os.chdir(tempfile.mkdtemp())  # vizdoom writes _vizdoom.ini into the working directory
     rows = {}
     for name in NAMES:
@@ -271,9 +270,7 @@ def main(argv=None):
             f" and the rest {r['full_other_ms']:.2f} -> {r['fast_other_ms']:.2f}"
         )
     print(f"  wrote {side_by_side(RESULTS / 'bullet_fast_render.png')}")
-    path = write_result(
-        "bench_envs", figures, "python -m experiments.bench_envs", time.perf_counter() - t_start
-    )
+    path = write_result("bench_envs", figures, "python -m experiments.bench_envs")
     print(f"  wrote {path}")
     return figures
 

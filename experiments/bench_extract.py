@@ -16,7 +16,6 @@ import json
 import os
 import subprocess
 import sys
-import time
 
 import jax
 import jax.numpy as jnp
@@ -73,7 +72,6 @@ def main(argv: list[str] | None = None) -> dict:
         acting = _acting(args.acting_batches, args.size, args.fields, args.tile, args.reps)
         print(json.dumps(acting))
         return acting
-    t_start = time.perf_counter()
 
     b, hw, c = args.batch, args.size, 3
     params = E.init(jax.random.key(0), num_fields=args.fields, channels=c)
@@ -157,12 +155,7 @@ def main(argv: list[str] | None = None) -> dict:
         for bb, r in per.items():
             d = acting[where][bb]["extract"]
             print(f"  acting batch {bb:>3}, {where:<9}: dense {d:>8.0f} frames/s, tiled x{r:.2f}")
-    path = write_result(
-        "bench_extract",
-        figures,
-        "python -m experiments.bench_extract",
-        time.perf_counter() - t_start,
-    )
+    path = write_result("bench_extract", figures, "python -m experiments.bench_extract")
     print(f"  wrote {path}")
     return figures
 

@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -90,7 +89,6 @@ def main(argv=None):
         help="vrbfn is always included: it is the baseline",
     )
     args = ap.parse_args(argv)
-    t_start = time.perf_counter()
     names = ["vrbfn", *[m for m in args.methods if m != "vrbfn"]]
     scratch = Path(tempfile.mkdtemp(prefix="bench_methods_"))
     cfgs = {m: method_config(m, args.env, args.steps, scratch) for m in names}
@@ -148,7 +146,6 @@ def main(argv=None):
         figures,
         f"python -m experiments.bench_methods --steps {args.steps} --rounds {args.rounds} "
         f"--methods {' '.join(names)}",
-        time.perf_counter() - t_start,
     )
     print(f"  wrote {path}")
     return figures

@@ -110,7 +110,6 @@ def main(argv=None) -> int:
             "error: SB3 is not installed; run `make bench-peers` (it installs it)", file=sys.stderr
         )
         return 2
-    t0 = time.perf_counter()
     walls: dict[str, list[float]] = {k: [] for k in commands(args.steps, "")}
     with tempfile.TemporaryDirectory(prefix="bench_peers_") as runs:
         for r in range(args.rounds):
@@ -128,7 +127,7 @@ def main(argv=None) -> int:
         "target_ratio": ">= 4",
     }
     cmd = f"python -m experiments.bench_peers --steps {args.steps} --rounds {args.rounds}"
-    path = write_result("bench_peers", figures, cmd, time.perf_counter() - t0)
+    path = write_result("bench_peers", figures, cmd)
     print(json.dumps(figures, indent=2))
     print(f"wrote {path}")
     return 0

@@ -10,7 +10,6 @@ Also runs the CartPole-v1 learning check. Writes ``results/bench_ppo.json``.
 from __future__ import annotations
 
 import argparse
-import time
 
 import jax
 import jax.numpy as jnp
@@ -31,7 +30,6 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--reps", type=int, default=20)
     ap.add_argument("--skip-cartpole", action="store_true")
     args = ap.parse_args(argv)
-    t_start = time.perf_counter()
 
     t, b, f = args.steps, args.envs, args.features
     cfg = ppo.PPOConfig()
@@ -110,9 +108,7 @@ def main(argv: list[str] | None = None) -> dict:
             f"  CartPole-v1: mean >= 195 first at {cp['steps_to_195']} steps, final "
             f"{cp['final_mean_return']:.1f}, {cp['wall_s']:.1f} s for 150k steps"
         )
-    path = write_result(
-        "bench_ppo", figures, "python -m experiments.bench_ppo", time.perf_counter() - t_start
-    )
+    path = write_result("bench_ppo", figures, "python -m experiments.bench_ppo")
     print(f"  wrote {path}")
     return figures
 

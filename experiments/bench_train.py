@@ -73,7 +73,6 @@ def main(argv=None):
     )
     ap.add_argument("--rounds", type=int, default=2, help="alternations of the two modes")
     args = ap.parse_args(argv)
-    t_start = time.perf_counter()
     cfg = dataclasses.replace(
         C.defaults(args.method), env=args.env, steps=args.steps, eval_episodes=0
     )
@@ -195,7 +194,6 @@ def main(argv=None):
         figures,
         f"python -m experiments.bench_train --method {cfg.method} --steps {args.steps} "
         f"--rounds {args.rounds}",
-        time.perf_counter() - t_start,
     )
     print(f"  wrote {path}")
     return figures

@@ -17,7 +17,6 @@ Writes ``results/bullet_diagnostics.json``.
 from __future__ import annotations
 
 import argparse
-import time
 
 import numpy as np
 import pybullet as pb
@@ -101,7 +100,6 @@ def main(argv=None):
     ap.add_argument("--episodes", type=int, default=100, help="random-action episodes per task")
     ap.add_argument("--oracle-episodes", type=int, default=20)
     args = ap.parse_args(argv)
-    t0 = time.perf_counter()
     rng = np.random.default_rng(0)
     figures = {}
     for name in ("loc", "reach"):
@@ -116,7 +114,6 @@ def main(argv=None):
         figures,
         f"python -m experiments.bullet_diagnostics --episodes {args.episodes} "
         f"--oracle-episodes {args.oracle_episodes}",
-        time.perf_counter() - t0,
     )
     print(f"  wrote {path}")
     return figures

@@ -12,11 +12,13 @@ import sys
 
 from experiments.train import parse
 from vrbfn_jax import config as C
+from vrbfn_jax import record
 from vrbfn_jax import train as T
 
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    record.invoked("experiments.evaluate", argv)
     try:
         T.reevaluate(parse(argv, description=__doc__), log=lambda m: print(m, flush=True))
     except C.ConfigError as err:

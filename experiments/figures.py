@@ -48,7 +48,7 @@ def training_curves(runs: list[tables.Run], envs, path: Path, title: str) -> Pat
     drawn = False
     for ax, env in zip(axes[0], envs, strict=True):
         for m in tables.METHODS:
-            curves = [c for r in runs if (r.env, r.method) == (env, m) and (c := _curve(r))]
+            curves = [c for r in runs if (r.env, r.row) == (env, m) and (c := _curve(r))]
             if not curves:
                 continue
             n = min(len(c[0]) for c in curves)
@@ -83,7 +83,7 @@ def noise_curves(runs: list[tables.Run], path: Path) -> Path | None:
     for row, env in zip(axes, envs, strict=True):
         for ax, kind in zip(row, ("gaussian", "salt_pepper"), strict=True):
             for m in tables.METHODS:
-                recs = [s for r, s in studied if (r.env, r.method) == (env, m)]
+                recs = [s for r, s in studied if (r.env, r.row) == (env, m)]
                 if not recs:
                     continue
                 levels = [p["level"] for p in recs[0]["curves"][kind]]

@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import os
 import tempfile
-import time
 
 import numpy as np
 
@@ -27,7 +26,6 @@ def main(argv=None):
     ap.add_argument("--envs", type=int, default=8)
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args(argv)
-    t0 = time.perf_counter()
     os.chdir(tempfile.mkdtemp())
     stats = []
     rng = np.random.default_rng(args.seed)
@@ -44,7 +42,7 @@ def main(argv=None):
         summary[key] = {"mean": round(float(vals.mean()), 4), "std": round(float(vals.std()), 4)}
     figures = {"env": args.env, "episodes": len(stats), "seed": args.seed, **summary}
     cmd = f"python -m experiments.random_policy --env {args.env} --episodes {args.episodes}"
-    path = write_result(f"random_{args.env}", figures, cmd, time.perf_counter() - t0)
+    path = write_result(f"random_{args.env}", figures, cmd)
     n = summary["native_return"]
     print(
         f"{args.env}: random native return {n['mean']:.3f} +- {n['std']:.3f} over "

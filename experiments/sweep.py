@@ -22,7 +22,6 @@ Exit status: 0 every cell finished, 1 some cell failed (the others ran), 2 bad a
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import socket
 import sys
@@ -34,7 +33,7 @@ from typing import NamedTuple
 
 from experiments.train import parse
 from vrbfn_jax import config as C
-from vrbfn_jax import rundir
+from vrbfn_jax import lock, record, rundir
 
 
 @dataclasses.dataclass(frozen=True)
@@ -127,16 +126,21 @@ def done_before(sweep: SweepConfig, cfg: C.TrainConfig) -> tuple[dict, dict | No
     ev = T.finished(cfg)
     if ev is None:
         return None
-    sample = rundir.run_path(cfg) / "eval_sample.json"
     if not _wants_sampled(sweep, cfg):
         return ev, None
-    return (ev, json.loads(sample.read_text())) if sample.exists() else None
+    sample = T.read_eval(rundir.run_path(cfg), "eval_sample.json")
+    return None if sample is None else (ev, sample)
 
 
-def run_cell(sweep: SweepConfig, cell: Cell, cfg: C.TrainConfig) -> CellResult:
-    """One cell, in a Ray worker: train (or resume), then the sampled evaluation."""
+def run_cell(
+    sweep: SweepConfig, cell: Cell, cfg: C.TrainConfig, argv: list[str], command: str
+) -> CellResult:
+    """One cell, in a Ray worker: train (or resume), then the sampled evaluation, holding the
+    run directory's lock across both. Its records name the sweep's ``command`` and the
+    ``python -m experiments.train`` command (``argv``) that repeats the cell alone."""
     from vrbfn_jax import train as T
 
+    record.invoked("experiments.train", argv, command=command, sweep_cell=str(cell))
     t0 = time.perf_counter()
     path = rundir.run_path(cfg)
 
@@ -146,15 +150,20 @@ def run_cell(sweep: SweepConfig, cell: Cell, cfg: C.TrainConfig) -> CellResult:
             print(msg, file=f)
 
     host = socket.gethostname()
-    log(f"--- sweep cell {cell} on {host}, pid {os.getpid()}, {time.strftime('%F %T')}")
-    out = T.train(cfg, log=log, progress=False)
-    ev_s = None
-    if out.status in ("finished", "already_done") and _wants_sampled(sweep, cfg):
-        f = path / "eval_sample.json"
-        if f.exists():
-            ev_s = json.loads(f.read_text())
-        else:
-            ev_s = T.reevaluate(dataclasses.replace(cfg, eval_policy="sample"), log=log)[1]
+    try:
+        held = lock.acquire(path, cfg.break_lock, log)
+    except lock.RunLocked as err:
+        return CellResult(cell, "locked", str(path), host=host, error=str(err))
+    try:
+        log(f"--- sweep cell {cell} on {host}, pid {os.getpid()}, {time.strftime('%F %T')}")
+        out = T.train(cfg, log=log, progress=False)
+        ev_s = None
+        if out.status in ("finished", "already_done") and _wants_sampled(sweep, cfg):
+            ev_s = T.read_eval(path, "eval_sample.json")
+            if ev_s is None:
+                ev_s = T.reevaluate(dataclasses.replace(cfg, eval_policy="sample"), log=log)[1]
+    finally:
+        lock.release(held)
     wall = time.perf_counter() - t0
     return CellResult(cell, out.status, str(path), out.eval, ev_s, wall, host)
 
@@ -177,6 +186,8 @@ def _minutes(s: float) -> str:
 def _line(r: CellResult) -> str:
     if r.status == "failed":
         return f"{r.cell}: FAILED: {r.error}"
+    if r.status == "locked":
+        return f"{r.cell}: LOCKED: {r.error}"
     if r.status in ("finished", "already_done"):
         where = f" on {r.host}" if r.host else ""
         sampled = f", sampled {score(r.eval_sample)}" if r.eval_sample else ""
@@ -211,7 +222,7 @@ def summary(results: list[CellResult], wall_s: float) -> str:
     rows = ["| cell | status | greedy | sampled | wall | attempts | run directory |"]
     rows.append("|---|---|---|---|---|---|---|")
     for r in results:
-        status = r.status if r.status != "failed" else f"failed: {r.error}"
+        status = f"{r.status}: {r.error}" if r.status in ("failed", "locked") else r.status
         rows.append(
             f"| {r.cell} | {status} | {score(r.eval)} | {score(r.eval_sample)} | "
             f"{_minutes(r.wall_s)} | {r.attempts if r.attempts else '-'} | {r.path} |"
@@ -237,8 +248,13 @@ def sweep(sweep_cfg: SweepConfig, train_args: list[str], log=print) -> list[Cell
             continue
         if before is not None:
             results[cell] = CellResult(cell, "already_done", str(rundir.run_path(cfg)), *before)
-        else:
-            todo.append((cell, cfg))
+            continue
+        try:
+            lock.check(rundir.run_path(cfg), cfg.break_lock)
+        except lock.RunLocked as err:
+            results[cell] = CellResult(cell, "locked", str(rundir.run_path(cfg)), error=str(err))
+            continue
+        todo.append((cell, cfg))
     for r in results.values():
         log(_line(r))
 
@@ -257,6 +273,7 @@ def sweep(sweep_cfg: SweepConfig, train_args: list[str], log=print) -> list[Cell
                 warnings.filterwarnings("ignore", "os.fork", RuntimeWarning)
                 ray.init(address=address, log_to_driver=True, runtime_env=env, **local)
         task = ray.remote(run_cell)
+        command = record.invocation().command
         sweep_id = uuid.uuid4().hex[:8]
         pending = {}
         for cell, cfg in todo:
@@ -267,7 +284,7 @@ def sweep(sweep_cfg: SweepConfig, train_args: list[str], log=print) -> list[Cell
                 num_cpus=sweep_cfg.cpus_per_cell,
                 max_retries=sweep_cfg.retries,
                 retry_exceptions=False,
-            ).remote(sweep_cfg, cell, cfg)
+            ).remote(sweep_cfg, cell, cfg, cell_argv(sweep_cfg, cell, train_args), command)
             pending[ref] = (cell, cfg)
         log(
             f"sweep {sweep_id}: {len(todo)} cells to run ({len(cells) - len(todo)} done or "
@@ -341,6 +358,7 @@ def parse_sweep(argv: list[str]) -> tuple[SweepConfig, list[str]]:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    record.invoked("experiments.sweep", argv)
     try:
         cfg, train_args = parse_sweep(argv)
         plan(cfg, train_args)  # every cell checked before Ray starts

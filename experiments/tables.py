@@ -96,6 +96,12 @@ class Run:
     path: Path
     steps: int
     evals: dict  # policy ("greedy", "sample") -> that eval.json
+    label: str = ""  # a run variant (``--label``): its own row, "method (label)"
+
+    @property
+    def row(self) -> str:
+        """The row the run belongs to: its method, or ``method-label``."""
+        return f"{self.method}-{self.label}" if self.label else self.method
 
 
 def find_runs(roots: Iterable[Path | str]) -> list[Run]:
@@ -107,18 +113,22 @@ def find_runs(roots: Iterable[Path | str]) -> list[Run]:
         for cfg_file in sorted(root.glob("*/*/seed*/config.json")):
             path = cfg_file.parent
             cfg = json.loads(cfg_file.read_text())["config"]
+            label = cfg.get("label", "")
+            row = f"{cfg['method']}-{label}" if label else cfg["method"]
             where = (path.parent.parent.name, path.parent.name, path.name)
-            if where != (cfg["env"], cfg["method"], f"seed{cfg['seed']}"):
+            if where != (cfg["env"], row, f"seed{cfg['seed']}"):
                 continue
             evals = {}
             for policy, name in (("greedy", "eval.json"), ("sample", "eval_sample.json")):
                 f = path / name
                 if f.exists() and (ev := json.loads(f.read_text())).get("episodes"):
                     evals[policy] = ev
-            key = (cfg["env"], cfg["method"], cfg["seed"])
+            key = (cfg["env"], row, cfg["seed"])
             if evals and key not in out:
-                out[key] = Run(*key, path, int(cfg["steps"]), evals)
-    return sorted(out.values(), key=lambda r: (r.env, r.method, r.seed))
+                out[key] = Run(
+                    cfg["env"], cfg["method"], cfg["seed"], path, int(cfg["steps"]), evals, label
+                )
+    return sorted(out.values(), key=lambda r: (r.env, r.row, r.seed))
 
 
 def pool(stats: list[dict]) -> dict:
@@ -215,12 +225,27 @@ def _budget(runs: list[Run], steps: int | None) -> list[Run]:
     return [r for r in runs if steps is None or r.steps == steps]
 
 
+def rows_of(runs: list[Run], envs) -> tuple[str, ...]:
+    """The paper's methods, then each labelled variant that has a run on one of ``envs``, after
+    its method."""
+    variants = sorted({r.row for r in runs if r.label and r.env in envs})
+    out = []
+    for m in METHODS:
+        out += [m, *(v for v in variants if v.split("-", 1)[0] == m)]
+    return tuple(out)
+
+
+def row_label(row: str) -> str:
+    method, _, label = row.partition("-")
+    return f"{LABELS[method]} ({label})" if label else LABELS[method]
+
+
 def _grid(runs: list[Run], envs, policy: str, steps: int | None) -> dict:
     cells = {}
-    for m in METHODS:
+    for m in rows_of(runs, envs):
         cells[m] = {}
         for e in envs:
-            here = _budget([r for r in runs if (r.env, r.method) == (e, m)], steps)
+            here = _budget([r for r in runs if (r.env, r.row) == (e, m)], steps)
             cells[m][e] = cell(here, STATISTIC[e], policy)
     return cells
 
@@ -244,15 +269,16 @@ def _notes(policy: str, steps: int | None) -> tuple[str, ...]:
 
 def _results_table(name, title, envs, runs, policy, steps) -> Table:
     cells = _grid(runs, envs, policy, steps)
+    rows = tuple(cells)
     return Table(
         name,
         title,
-        METHODS,
-        tuple(LABELS[m] for m in METHODS),
+        rows,
+        tuple(row_label(r) for r in rows),
         envs,
         cells,
         _text(cells),
-        _by_method(PAPER, envs, METHODS),
+        _by_method(PAPER, envs, rows),
         _notes(policy, steps),
     )
 
@@ -342,7 +368,7 @@ def table3(runs: list[Run], policy: str = "greedy", steps: int | None = 1_000_00
             recs = [
                 s
                 for r in _budget(runs, steps)
-                if (r.env, r.method) == (e, m) and (s := study_of(r, "resize"))
+                if (r.env, r.row) == (e, m) and (s := study_of(r, "resize"))
             ]
             c = _pool_evals([s["evals"]["320x240"] for s in recs], "native_return")
             if c is not None:
@@ -391,7 +417,7 @@ def table4(runs: list[Run], policy: str = "greedy", steps: int | None = 1_000_00
             evals = [
                 p["eval"]
                 for r in _budget(runs, steps)
-                if (r.env, r.method) == (e, m) and (s := study_of(r, "sizes"))
+                if (r.env, r.row) == (e, m) and (s := study_of(r, "sizes"))
                 for p in s["sizes"]
                 if p["size"] == int(size)
             ]
@@ -417,7 +443,7 @@ def table5(runs: list[Run], policy: str = "greedy", steps: int | None = 1_000_00
         recs = [
             (r, s)
             for r in _budget(runs, steps)
-            if (r.env, r.method) == (e, "vrbfn") and (s := study_of(r, "sparsity"))
+            if (r.env, r.row) == (e, "vrbfn") and (s := study_of(r, "sparsity"))
         ]
         share, reward = f"{e} %", f"{e} reward"
         rows += [share, reward]

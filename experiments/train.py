@@ -21,6 +21,7 @@ import io
 import sys
 
 from vrbfn_jax import config as C
+from vrbfn_jax import record
 from vrbfn_jax.rundir import CheckpointError
 
 
@@ -69,6 +70,7 @@ def cli(cls, argv: list[str], description: str, default=None):
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    record.invoked("experiments.train", argv)
     try:
         cfg = parse(argv)
         from vrbfn_jax.train import train

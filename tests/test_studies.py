@@ -15,7 +15,7 @@ from experiments import study_sizes as SZ
 from experiments import study_sparsity as SP
 from experiments.train import parse
 from tests.test_train import SMALL, _quiet
-from vrbfn_jax import rundir
+from vrbfn_jax import record
 from vrbfn_jax import train as T
 
 
@@ -46,8 +46,13 @@ def test_sparsity_study_on_a_trained_run(trained, capsys):
     # tau 0 removes nothing: the same test episodes as eval.json, to the last digit.
     assert rec["pruned"][0]["inactive"] == 0
     assert rec["pruned"][0]["eval"] | {"wall_s": 0} == out.eval | {"wall_s": 0}
-    assert "commit" in rec and rec["command"].startswith("python -m experiments.study_sparsity")
-    assert rec["machine"]["cpu"] == rundir.cpu_model()  # studies name the CPU they ran on
+    made = rec["record"]  # the study's own record: command, code, date, wall time, machine
+    assert made["python"].startswith("python -m experiments.study_sparsity")
+    assert made["machine"]["cpu"] == record.cpu_model() and made["machine"]["isa"] == (
+        record.isa_flags()
+    )
+    assert {"commit", "dirty", "date", "wall_s", "command"} <= set(made)
+    assert not (out.path / ".lock").exists()  # the study's lock is gone with it
 
     # Pruning cuts exactly the dead inputs' rows from both heads.
     run = T.load_trained(parse(args))

@@ -23,7 +23,8 @@ import pytest
 from experiments import aggregate, tables
 from experiments import sweep as S
 from vrbfn_jax import config as C
-from vrbfn_jax import rundir
+from vrbfn_jax import record, rundir
+from vrbfn_jax.record import begin
 
 ray = pytest.importorskip("ray")  # in the project's dependencies: this never skips under make
 
@@ -52,15 +53,26 @@ def fresh_ray():
 
 
 def test_a_sweep_runs_reports_a_bad_cell_and_skips_what_is_done(tmp_path, fresh_ray):
-    cfg = _sweep(tmp_path, [0, 1, 2])
+    cfg = _sweep(tmp_path, [0, 1, 2, 3])
     # Seed 2's directory holds a run of another config: that cell fails, the others run.
     (_, other), *_ = [(c, t) for c, t in S.plan(cfg, TINY) if c.seed == 2]
-    rundir.write_config(rundir.run_path(other), dataclasses.replace(other, steps=64))
+    rundir.write_config(rundir.run_path(other), dataclasses.replace(other, steps=64), begin())
+    # Seed 3's is held by a command on another host: reported as locked, not retried.
+    (_, held), *_ = [(c, t) for c, t in S.plan(cfg, TINY) if c.seed == 3]
+    held_dir = rundir.run_path(held)
+    held_dir.mkdir(parents=True)
+    (held_dir / ".lock").write_text(json.dumps({"host": "node-b", "pid": 7, "since": "then"}))
     logs = []
     results = S.sweep(cfg, TINY, log=logs.append)
     status = {r.cell.seed: r.status for r in results}
-    assert status == {0: "finished", 1: "finished", 2: "failed"}
+    assert status == {0: "finished", 1: "finished", 2: "failed", 3: "locked"}
     assert "different config" in results[2].error and "steps" in results[2].error
+    assert (
+        "in use by pid 7 on host node-b" in results[3].error and "--break-lock" in results[3].error
+    )
+    assert results[3].attempts is None and sorted(os.listdir(held_dir)) == [".lock"]
+    assert any("| hgs/vrbfn/seed3 | locked: " in m for m in logs)
+    sweep_command = record.invocation().command
     for r in results[:2]:
         path = Path(r.path)
         assert r.eval["episodes"] == 3 and r.eval["policy"] == "greedy"
@@ -68,14 +80,21 @@ def test_a_sweep_runs_reports_a_bad_cell_and_skips_what_is_done(tmp_path, fresh_
         assert (path / "eval_sample.json").exists() and (path / "curve.png").exists()
         assert "sweep cell hgs/vrbfn/seed" in (path / "train.log").read_text()
         assert r.attempts == 1
+        # Each record names the sweep's command and the command that repeats the cell alone.
+        for name in ("config.json", "eval.json", "eval_sample.json"):
+            made = json.loads((path / name).read_text())["record"]
+            assert made["command"] == sweep_command and made["sweep_cell"] == str(r.cell)
+            argv = S.cell_argv(cfg, r.cell, TINY)
+            assert made["python"] == record.python_command("experiments.train", argv)
+        assert not (path / ".lock").exists()
     assert any("hgs/vrbfn/seed0: finished: greedy" in m for m in logs)
-    assert any("2/3 cells done" in m for m in logs)
+    assert any("2/4 cells done" in m for m in logs)
     assert (tmp_path / "runs/hgs/vrbfn/seed2/config.json").exists()  # nothing was lost
 
     # The same sweep again: the finished cells are skipped before any task starts.
     again = []
     results2 = S.sweep(cfg, TINY, log=again.append)
-    assert [r.status for r in results2] == ["already_done", "already_done", "failed"]
+    assert [r.status for r in results2] == ["already_done", "already_done", "failed", "locked"]
     assert not any("cells to run" in m for m in again)
     assert results2[0].eval == results[0].eval
 
@@ -177,7 +196,7 @@ def test_bad_arguments_exit_2_with_one_line_before_anything_starts(
 def _fixture_run(root: Path, env, method, seed, episodes: list[float], sample=None, **cfg_kw):
     cfg = C.validate(C.TrainConfig(env=env, method=method, seed=seed, runs=str(root), **cfg_kw))
     path = rundir.run_path(cfg)
-    rundir.write_config(path, cfg)
+    rundir.write_config(path, cfg, begin())
 
     def ev(values, policy):
         n = len(values)
@@ -232,3 +251,30 @@ def test_aggregate_pools_the_seeds_as_computed_by_hand(tmp_path):
     assert "| CNN | no run | 10.5 +- 4.8 | no run |" in md
     js = json.loads((out / "table1.json").read_text())
     assert js["cells"]["vrbfn"]["hgs"]["seeds"] == 2 and "commit" in js
+
+
+def test_a_labelled_variant_lives_apart_and_has_its_own_row(tmp_path, capsys):
+    from experiments import train as cli
+
+    root = tmp_path / "results"
+    args = ["--env", "hgs", "--method", "cnn", "--runs", str(root), "--label", "ppo_frozen"]
+    cfg = cli.parse([*args, "--ppo.lr", "3e-4"])
+    assert rundir.run_path(cfg) == (root / "hgs" / "cnn-ppo_frozen" / "seed0").resolve()
+    assert cli.main([*args[:-1], "frozen/../x", "--steps", "64"]) == 2
+    assert "--label 'frozen/../x': use letters, digits" in capsys.readouterr().err
+    _fixture_run(root, "hgs", "cnn", 0, [10.0])
+    _fixture_run(root, "hgs", "cnn", 0, [30.0], label="ppo_frozen")
+    _fixture_run(root, "hgs", "cnn", 1, [50.0], label="ppo_frozen")
+    runs = tables.find_runs([root])
+    assert [(r.row, r.seed) for r in runs] == [
+        ("cnn", 0),
+        ("cnn-ppo_frozen", 0),
+        ("cnn-ppo_frozen", 1),
+    ]
+    t1 = tables.table1(runs)
+    assert t1.rows[:3] == ("cnn", "cnn-ppo_frozen", "vrbfn")
+    assert t1.row_labels[1] == "CNN (ppo_frozen)" and t1.cells["cnn"]["hgs"]["mean"] == 10.0
+    assert t1.cells["cnn-ppo_frozen"]["hgs"]["mean"] == 40.0
+    assert t1.paper["cnn-ppo_frozen"]["hgs"] is None  # the paper has no such row
+    # A label is part of the config: the unlabelled run is not the labelled one.
+    assert C.differences({"label": ""}, {"label": "ppo_frozen"}) == ["label: '' -> 'ppo_frozen'"]

@@ -101,7 +101,11 @@ def test_smoke_run_writes_every_artefact(tmp_path):
     assert p == (tmp_path / "runs" / "hgs" / "vrbfn" / "seed0").resolve()
     conf = json.loads((p / "config.json").read_text())
     assert conf["config"]["env"] == "hgs" and conf["config"]["ppo"]["gamma"] == 0.99
-    assert {"version", "commit", "machine"} <= set(conf)
+    assert {"version", "record"} <= set(conf) and "resumes" not in conf
+    made = conf["record"]
+    assert {"command", "python", "commit", "dirty", "date", "wall_s", "machine"} <= set(made)
+    assert {"cpu", "isa", "cpu_count", "platform", "versions", "type"} <= set(made["machine"])
+    assert {"jax", "jaxlib", "vizdoom", "pybullet"} <= set(made["machine"]["versions"])
     rows = rundir.read_metrics(p)
     assert [int(r["update"]) for r in rows] == [1, 2, 3, 4, 5, 6]
     assert int(rows[-1]["env_steps"]) == 384
@@ -116,6 +120,9 @@ def test_smoke_run_writes_every_artefact(tmp_path):
     ]  # the last 3 kept
     ev = json.loads((p / "eval.json").read_text())
     assert ev["episodes"] == 3 and ev["policy"] == "greedy"
+    assert ev["record"]["date"] == made["date"] and ev["record"]["wall_s"] >= ev["wall_s"]
+    assert 0 < ev["train_wall_s"] <= ev["record"]["wall_s"]
+    assert not (p / ".lock").exists()  # released at the end
     assert {"mean", "std"} <= set(ev["native_return"]) and "length" in ev
     assert (p / "curve.png").read_bytes()[:4] == b"\x89PNG"
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import re
 from pathlib import Path
 
 from vrbfn_jax.envs import ENV_IDS, THREADED
@@ -111,7 +112,12 @@ class TrainConfig:
     eval_policy: str = "greedy"
     """greedy (the most probable action, as the paper) or sample."""
     runs: str = "runs"
-    """Root folder; the run lives in <runs>/<env>/<method>/seed<k>/."""
+    """Root folder; the run lives in <runs>/<env>/<method>/seed<k>/ (with a label:
+    <runs>/<env>/<method>-<label>/seed<k>/)."""
+    label: str = ""
+    """A name for a variant of the method (other settings, same method): its runs live apart,
+    in <method>-<label>/, and make tables gives them a row of their own, "method (label)".
+    Letters, digits, '_' and '.'."""
     num_envs: int = 8
     """Parallel envs."""
     num_workers: int | None = None
@@ -148,6 +154,9 @@ class TrainConfig:
     each checkpoint, so that a run resumed from one replays the uninterrupted run exactly."""
     overwrite: bool = False
     """Start afresh in a run directory that holds a different config."""
+    break_lock: bool = False
+    """Take over the run directory's lock (``.lock``) from the command that holds it, even on
+    another host. Only once that command is known to have stopped: two writers ruin a run."""
     vrbfn: VRBFNConfig = dataclasses.field(default_factory=VRBFNConfig)
     """The VRBFN extractor."""
     cnn: CNNConfig = dataclasses.field(default_factory=CNNConfig)
@@ -184,6 +193,11 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     if cfg.eval_policy not in EVAL_POLICIES:
         raise ConfigError(
             f"unknown eval policy {cfg.eval_policy!r}; valid: {', '.join(EVAL_POLICIES)}"
+        )
+    if cfg.label and not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.]*", cfg.label):
+        raise ConfigError(
+            f"--label {cfg.label!r}: use letters, digits, '_' and '.' (it names a folder), "
+            "starting with a letter or digit"
         )
     if cfg.seed < 0 or cfg.auto.seed < 0:
         raise ConfigError(f"SEED must be >= 0, got {cfg.seed if cfg.seed < 0 else cfg.auto.seed}")
@@ -267,10 +281,18 @@ def to_dict(cfg) -> dict:
 
 
 # Fields that change where a run lives or how it is driven, not what it computes.
-NOT_COMPARED = ("runs", "overwrite", "eval_episodes", "eval_policy", "num_workers", "pin_cpus")
+NOT_COMPARED = (
+    "runs",
+    "overwrite",
+    "break_lock",
+    "eval_episodes",
+    "eval_policy",
+    "num_workers",
+    "pin_cpus",
+)
 # Fields added since runs were first saved, with the value that a saved config without them
 # ran with: such a run is the same run, not a different config.
-ADDED = {"actors": 0, "vrbfn.tile": 0}
+ADDED = {"actors": 0, "vrbfn.tile": 0, "label": ""}
 # Each method's own settings: another method's section does not change what a run computes, so a
 # run is not refused for it (a new auto.* default must not orphan every vrbfn run).
 SECTIONS = {"vrbfn": "vrbfn", "cnn": "cnn", "cnn_auto": "cnn", "cnn_rdm": "cnn"}

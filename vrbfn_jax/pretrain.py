@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from vrbfn_jax import cnn, rundir
+from vrbfn_jax import cnn, record, rundir
 from vrbfn_jax import config as C
 from vrbfn_jax.envs.vector import VectorEnv
 
@@ -167,6 +167,7 @@ def _read_losses(path: Path) -> dict | None:
 def ensure(cfg: C.TrainConfig, log=print, progress: bool | None = None) -> Path:
     """Pre-trains ``cfg``'s autoencoder until :func:`stop_epoch` unless the cache holds that
     pass already (a cache trained further serves it as it is). Returns the cache path."""
+    stamp = record.begin()
     path = cache_path(cfg)
     _refuse_or_reset(path, cfg, log)
     a = cfg.auto
@@ -175,9 +176,7 @@ def ensure(cfg: C.TrainConfig, log=print, progress: bool | None = None) -> Path:
         return path
     use_bar = sys.stderr.isatty() if progress is None else progress
     path.mkdir(parents=True, exist_ok=True)
-    (path / "config.json").write_text(
-        json.dumps({"config": cache_config(cfg), "commit": rundir._git_commit()}, indent=2) + "\n"
-    )
+    record.write_json(path / "config.json", {"config": cache_config(cfg)}, stamp)
     t0 = time.perf_counter()
     data = path / "frames.npy"
     if data.exists():
@@ -280,14 +279,14 @@ def ensure(cfg: C.TrainConfig, log=print, progress: bool | None = None) -> Path:
     why = "the held-out plateau" if used < a.epochs else f"the most epochs, {a.epochs}"
     log(f"auto: using epoch {used} ({why}; held-out gain of that pass {gain:.1%})")
     _plot(path, history, used, frames[val_idx[:8]], model, params, cfg.env)
-    record = {
+    losses = {
         **history,
         "used": used,
         "wall_s": round(time.perf_counter() - t0, 1),
         "steps": used * steps_per_epoch,
     }
-    (path / "losses.json").write_text(json.dumps(record, indent=2) + "\n")
-    log(f"auto: pre-trained ({record['wall_s']:.0f} s this call): {path}")
+    record.write_json(path / "losses.json", losses, stamp)
+    log(f"auto: pre-trained ({losses['wall_s']:.0f} s this call): {path}")
     return path
 
 

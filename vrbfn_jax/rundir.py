@@ -10,16 +10,13 @@ from __future__ import annotations
 import csv
 import json
 import math
-import os
-import platform
-import subprocess
 from pathlib import Path
 
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
-from vrbfn_jax import __version__, ppo
+from vrbfn_jax import __version__, ppo, record
 from vrbfn_jax import config as C
 
 CSV_FIELDS = (
@@ -41,53 +38,29 @@ TIMING_FIELDS = ("steps_per_s", "time_sim_s", "time_act_s", "time_learn_s")
 
 
 def run_path(cfg: C.TrainConfig) -> Path:
-    return Path(cfg.runs).resolve() / cfg.env / cfg.method / f"seed{cfg.seed}"
+    """``<runs>/<env>/<method>[-<label>]/seed<k>/``."""
+    method = f"{cfg.method}-{cfg.label}" if cfg.label else cfg.method
+    return Path(cfg.runs).resolve() / cfg.env / method / f"seed{cfg.seed}"
 
 
-def _git_commit() -> str:
-    try:
-        return subprocess.run(
-            ["git", "rev-parse", "HEAD"],
-            capture_output=True,
-            text=True,
-            check=True,
-            cwd=Path(__file__).resolve().parent,
-        ).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
-def cpu_model() -> str:
-    """The CPU's model name (machines of this project differ: Intel or AMD)."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
-def machine() -> dict:
-    """What a result was made on: the CPU model, its cores, and jax's backend."""
-    return {
-        "platform": platform.platform(),
-        "cpu": cpu_model(),
-        "cpu_count": os.cpu_count(),
-        "jax_backend": jax.default_backend(),
-        "jax_version": jax.__version__,
-    }
-
-
-def write_config(path: Path, cfg: C.TrainConfig) -> None:
-    record = {
-        "config": C.to_dict(cfg),
-        "version": __version__,
-        "commit": _git_commit(),
-        "machine": machine(),
-    }
+def write_config(path: Path, cfg: C.TrainConfig, stamp: record.Stamp) -> None:
+    """config.json: the resolved config and the record of the command that started the run.
+    A resumed run keeps what its file holds and adds the resuming command's record to
+    ``resumes``."""
     path.mkdir(parents=True, exist_ok=True)
-    (path / "config.json").write_text(json.dumps(record, indent=2) + "\n")
+    f = path / "config.json"
+    body = {"config": C.to_dict(cfg), "version": __version__}
+    if not f.exists():
+        record.write_json(f, body, stamp)
+        return
+    saved = read_record(path)
+    saved["resumes"] = [*saved.get("resumes", []), stamp.finish()]
+    record.write_text(f, json.dumps({**saved, **body}, indent=2) + "\n")
+
+
+def read_record(path: Path) -> dict:
+    """The whole of ``path``'s config.json (config, version, record, resumes)."""
+    return json.loads((path / "config.json").read_text())
 
 
 def read_config(path: Path) -> dict | None:

@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from vrbfn_jax import config as C
-from vrbfn_jax import evaluate, methods, ppo, rollout, rundir
+from vrbfn_jax import evaluate, lock, methods, ppo, record, rollout, rundir
 from vrbfn_jax import networks as nets
 from vrbfn_jax.envs.vector import VectorEnv
 
@@ -300,8 +300,9 @@ def random_policy(action_space, seed: int):
     return lambda frames, t: rng.uniform(low, high, (len(frames), *low.shape)).astype(low.dtype)
 
 
-def _finish(path: Path, ev: dict | None, log) -> Outcome:
-    (path / "eval.json").write_text(json.dumps(ev or {"episodes": 0}, indent=2) + "\n")
+def _finish(path: Path, ev: dict | None, log, stamp: record.Stamp, **more) -> Outcome:
+    """eval.json (the test episodes, and ``more`` such as the training's wall time)."""
+    record.write_json(path / "eval.json", {**(ev or {"episodes": 0}), **more}, stamp)
     log(f"done: {path}")
     return Outcome("finished", path, ev)
 
@@ -319,26 +320,52 @@ def _refuse_other_config(cfg: C.TrainConfig, path: Path) -> list[str]:
     return diffs
 
 
-def _eval_json(path: Path) -> dict | None:
-    f = path / "eval.json"
-    return json.loads(f.read_text()) if f.exists() else None
+# What eval.json holds beside the test episodes' summary: how it was made.
+MADE = ("record", "train_wall_s")
+
+
+def read_eval(path: Path, name: str = "eval.json") -> dict | None:
+    """An evaluation's summary of its test episodes (as :func:`run_eval` returns it, without
+    its record), or None if ``path`` has no such file."""
+    f = path / name
+    if not f.exists():
+        return None
+    return {k: v for k, v in json.loads(f.read_text()).items() if k not in MADE}
 
 
 def finished(cfg: C.TrainConfig) -> dict | None:
     """``cfg``'s eval.json if its run directory holds this config trained and evaluated, else
     None (nothing there yet, or a run to resume). A different config raises ConfigError."""
     path = rundir.run_path(cfg)
-    return None if _refuse_other_config(cfg, path) else _eval_json(path)
+    return None if _refuse_other_config(cfg, path) else read_eval(path)
 
 
 def train(cfg: C.TrainConfig, log=print, progress: bool | None = None) -> Outcome:
-    """Trains, resumes or reports the run directory of ``cfg``. See the module docstring."""
+    """Trains, resumes or reports the run directory of ``cfg``, holding its lock throughout
+    (:mod:`vrbfn_jax.lock`). See the module docstring."""
+    stamp = record.begin()
     cfg = C.validate(cfg)
     path = rundir.run_path(cfg)
+    with lock.hold(path, cfg.break_lock, log):
+        return _train(cfg, path, stamp, log, progress)
+
+
+def _clear(path: Path) -> None:
+    """Empties a run directory but for its lock, which this command holds."""
+    for child in path.iterdir():
+        if child.name == lock.NAME:
+            continue
+        if child.is_dir() and not child.is_symlink():
+            shutil.rmtree(child)
+        else:
+            child.unlink()
+
+
+def _train(cfg: C.TrainConfig, path: Path, stamp: record.Stamp, log, progress) -> Outcome:
     if _refuse_other_config(cfg, path):
         log(f"--overwrite: removing {path}")
-        shutil.rmtree(path)
-    elif (ev := _eval_json(path)) is not None:
+        _clear(path)
+    elif (ev := read_eval(path)) is not None:
         log(f"{path} is already trained and evaluated; not retraining.")
         if ev.get("episodes"):
             log(f"eval: {_format_eval(ev)}")
@@ -353,7 +380,7 @@ def train(cfg: C.TrainConfig, log=print, progress: bool | None = None) -> Outcom
 
         # Before the run directory exists: a refused cache leaves nothing behind.
         pretrain.ensure(cfg, log=log, progress=progress)
-    rundir.write_config(path, cfg)
+    rundir.write_config(path, cfg, stamp)
     if cfg.method == "random":
         ev = None
         if cfg.eval_episodes:
@@ -362,7 +389,7 @@ def train(cfg: C.TrainConfig, log=print, progress: bool | None = None) -> Outcom
                 dataclasses.replace(cfg, eval_policy="uniform"), random_policy(act_space, cfg.seed)
             )
             log(f"eval: {_format_eval(ev)}")
-        return _finish(path, ev, log)
+        return _finish(path, ev, log, stamp)
 
     agent = build_agent(cfg, obs_space.shape, act_space)
     counts = trainable_params(agent.state)
@@ -394,13 +421,20 @@ def train(cfg: C.TrainConfig, log=print, progress: bool | None = None) -> Outcom
     if status != "finished":
         return Outcome(status, path, None)
 
-    _plot_curve(path, rundir.read_metrics(path), cfg)
+    rows = rundir.read_metrics(path)
+    _plot_curve(path, rows, cfg)
     ev = None
     if cfg.eval_episodes:
         log(f"evaluating: {cfg.eval_episodes} episodes, {cfg.eval_policy} policy ...")
         ev = run_eval(cfg, agent, state, resume.fixed, resume.key)
         log(f"eval: {_format_eval(ev)}")
-    return _finish(path, ev, log)
+    return _finish(path, ev, log, stamp, train_wall_s=round(_train_wall(rows, cfg), 1))
+
+
+def _train_wall(rows: list[dict], cfg: C.TrainConfig) -> float:
+    """The training time of every update in metrics.csv, over all the sessions that made it."""
+    batch = cfg.num_envs * cfg.rollout_steps
+    return sum(batch / float(r["steps_per_s"]) for r in rows if float(r["steps_per_s"] or 0) > 0)
 
 
 class Trained(NamedTuple):
@@ -411,6 +445,11 @@ class Trained(NamedTuple):
     state: ppo.TrainState
     fixed: dict
     key: jax.Array
+
+
+def hold_trained(cfg: C.TrainConfig, log=print):
+    """The lock of ``cfg``'s run directory, for a command that evaluates or studies it."""
+    return lock.hold(rundir.run_path(C.validate(cfg)), cfg.break_lock, log)
 
 
 def load_trained(cfg: C.TrainConfig) -> Trained:
@@ -444,12 +483,13 @@ def load_trained(cfg: C.TrainConfig) -> Trained:
 def reevaluate(cfg: C.TrainConfig, log=print) -> tuple[Path, dict]:
     """Test episodes of a fully trained run with ``cfg.eval_policy`` and ``cfg.eval_episodes``,
     from its last checkpoint, written to ``eval_<policy>.json`` beside its ``eval.json``."""
-    run = load_trained(cfg)
-    path = run.path
-    log(f"evaluating {path}: {cfg.eval_episodes} episodes, {cfg.eval_policy} policy ...")
-    ev = run_eval(cfg, run.agent, run.state, run.fixed, run.key)
-    out = path / f"eval_{cfg.eval_policy}.json"
-    out.write_text(json.dumps(ev, indent=2) + "\n")
+    stamp = record.begin()
+    with hold_trained(cfg, log):
+        run = load_trained(cfg)
+        path = run.path
+        log(f"evaluating {path}: {cfg.eval_episodes} episodes, {cfg.eval_policy} policy ...")
+        ev = run_eval(cfg, run.agent, run.state, run.fixed, run.key)
+        out = record.write_json(path / f"eval_{cfg.eval_policy}.json", ev, stamp)
     log(f"eval: {_format_eval(ev)}\nwrote {out}")
     return out, ev
 
