@@ -8,7 +8,7 @@ import argparse
 import sys
 from collections.abc import Callable
 
-from experiments.train import parse
+from experiments.train import guard, parse, split_debug
 from vrbfn_jax import config as C
 from vrbfn_jax import record, rundir
 from vrbfn_jax import train as T
@@ -21,14 +21,16 @@ def main(
     flags: Callable[[argparse.ArgumentParser], None],
     study: Callable[[C.TrainConfig, argparse.Namespace, Callable], dict],
 ) -> int:
-    """``study(cfg, own_flags, log) -> record`` for the run that ``argv`` names. Exit status 0,
-    or 2 with one line for a bad flag, a missing or unfinished run (a ConfigError)."""
-    argv = sys.argv[1:] if argv is None else argv
+    """``study(cfg, own_flags, log) -> record`` for the run that ``argv`` names, holding its
+    lock. Exit status 0; 2 with one line for a bad flag, a missing or unfinished run (a
+    ConfigError) or a run in use; 1 with one line for a file that cannot be read or written."""
+    argv, debug = split_debug(sys.argv[1:] if argv is None else argv)
     record.invoked(f"experiments.study_{name}", argv)
     i = argv.index("--") if "--" in argv else len(argv)
     own = argparse.ArgumentParser(prog=f"study_{name} ... --", add_help=False, exit_on_error=False)
     flags(own)
-    try:
+
+    def body() -> int:
         cfg = parse(argv[:i], description=doc)
         try:
             args = own.parse_args(argv[i + 1 :])
@@ -42,8 +44,7 @@ def main(
             out = record.write_json(
                 rundir.run_path(cfg) / f"study_{name}.json", {"study": name, **result}, stamp
             )
-    except C.ConfigError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    print(f"wrote {out}")
-    return 0
+        print(f"wrote {out}")
+        return 0
+
+    return guard(body, debug)

@@ -10,22 +10,20 @@ from __future__ import annotations
 
 import sys
 
-from experiments.train import parse
-from vrbfn_jax import config as C
+from experiments.train import guard, parse, split_debug
 from vrbfn_jax import record
 from vrbfn_jax import train as T
 
 
 def main(argv=None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
+    argv, debug = split_debug(sys.argv[1:] if argv is None else argv)
     record.invoked("experiments.evaluate", argv)
-    try:
-        T.reevaluate(parse(argv, description=__doc__), log=lambda m: print(m, flush=True))
-    except C.ConfigError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    return 0
 
+    def body() -> int:
+        T.reevaluate(parse(argv, description=__doc__), log=lambda m: print(m, flush=True))
+        return 0
+
+    return guard(body, debug)
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -201,7 +201,7 @@ def _line(r: CellResult) -> str:
 def _error_line(err: BaseException) -> str:
     cause = getattr(err, "cause", None) or err
     text = str(cause).strip().splitlines()
-    return f"{type(cause).__name__}: {text[-1] if text else ''}"[:300]
+    return f"{type(cause).__name__}: {text[-1] if text else ''}"[:500]
 
 
 def _attempts(names: dict[str, Cell]) -> dict[Cell, int]:
@@ -243,7 +243,7 @@ def sweep(sweep_cfg: SweepConfig, train_args: list[str], log=print) -> list[Cell
     for cell, cfg in cells:
         try:
             before = done_before(sweep_cfg, cfg)
-        except C.ConfigError as err:
+        except (C.ConfigError, rundir.RunIOError) as err:
             results[cell] = CellResult(cell, "failed", str(rundir.run_path(cfg)), error=str(err))
             continue
         if before is not None:

@@ -10,7 +10,9 @@ resnet (torchvision's ResNet18, ImageNet weights given by --resnet.weights); ran
 random actions, no training). The PPO defaults of cnn and cnn_auto are the Atari ones (see
 --ppo.*).
 
-Exit status: 0 done (or already done), 1 stopped on a non-finite loss, 2 bad arguments,
+Exit status: 0 done (or already done), 1 stopped on a non-finite loss or a file that cannot be
+read or written (a full disk, a damaged config.json: one line that says what to do; --debug or
+VRBFN_DEBUG=1 adds the traceback), 2 bad arguments or a run directory in use by another command,
 130 interrupted (a checkpoint was saved; run the same command again to resume).
 """
 
@@ -18,11 +20,13 @@ from __future__ import annotations
 
 import contextlib
 import io
+import os
 import sys
+from collections.abc import Callable
 
 from vrbfn_jax import config as C
 from vrbfn_jax import record
-from vrbfn_jax.rundir import CheckpointError
+from vrbfn_jax.rundir import CheckpointError, RunIOError, io_failure
 
 
 def _one_line_tyro_error(text: str) -> str:
@@ -68,21 +72,48 @@ def cli(cls, argv: list[str], description: str, default=None):
         raise
 
 
-def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    record.invoked("experiments.train", argv)
-    try:
-        cfg = parse(argv)
-        from vrbfn_jax.train import train
+DEBUG_ENV = "VRBFN_DEBUG"
 
-        outcome = train(cfg, log=lambda msg: print(msg, flush=True))
+
+def split_debug(argv: list[str]) -> tuple[list[str], bool]:
+    """``argv`` without ``--debug``, and whether a traceback was asked for (``--debug`` or
+    ``VRBFN_DEBUG=1``)."""
+    debug = "--debug" in argv or os.environ.get(DEBUG_ENV, "") not in ("", "0")
+    if debug:
+        os.environ[DEBUG_ENV] = "1"  # the library's quieted writes show their output too
+    return [a for a in argv if a != "--debug"], debug
+
+
+def guard(body: Callable[[], int], debug: bool = False) -> int:
+    """An entry point's body, its failures as one line on stderr: a bad setting (exit 2), a
+    file that cannot be read or written, a full disk, no readable checkpoint (exit 1; the
+    traceback too with ``debug``)."""
+    try:
+        return body()
     except C.ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    except CheckpointError as err:
-        print(f"error: {err}", file=sys.stderr)
+    except (CheckpointError, RunIOError, OSError) as err:
+        if debug:
+            raise
+        line = io_failure(err, "accessing") if isinstance(err, OSError) else err
+        print(f"error: {line} (--debug or {DEBUG_ENV}=1 shows the traceback)", file=sys.stderr)
         return 1
-    return {"finished": 0, "already_done": 0, "nonfinite": 1, "interrupted": 130}[outcome.status]
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv, debug = split_debug(sys.argv[1:] if argv is None else argv)
+    record.invoked("experiments.train", argv)
+
+    def body() -> int:
+        from vrbfn_jax.train import train
+
+        outcome = train(parse(argv), log=lambda msg: print(msg, flush=True))
+        return {"finished": 0, "already_done": 0, "nonfinite": 1, "interrupted": 130}[
+            outcome.status
+        ]
+
+    return guard(body, debug)
 
 
 if __name__ == "__main__":

@@ -153,7 +153,8 @@ class TrainConfig:
     """Updates between checkpoints (about a minute at full speed here). Envs are re-seeded at
     each checkpoint, so that a run resumed from one replays the uninterrupted run exactly."""
     overwrite: bool = False
-    """Start afresh in a run directory that holds a different config."""
+    """Start afresh in a run directory that holds a different config, or whose config.json,
+    metrics.csv or eval.json cannot be read."""
     break_lock: bool = False
     """Take over the run directory's lock (``.lock``) from the command that holds it, even on
     another host. Only once that command is known to have stopped: two writers ruin a run."""

@@ -7,9 +7,17 @@ counters as JSON beside it.
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import errno
+import io
 import json
+import logging
 import math
+import os
+import shutil
+import sys
+import tempfile
 from pathlib import Path
 
 import jax
@@ -58,14 +66,77 @@ def write_config(path: Path, cfg: C.TrainConfig, stamp: record.Stamp) -> None:
     record.write_text(f, json.dumps({**saved, **body}, indent=2) + "\n")
 
 
+class RunIOError(RuntimeError):
+    """A run's file that cannot be read or written: one line that names it, says why, and what
+    to do."""
+
+
+def unreadable(f: Path, why: str) -> RunIOError:
+    return RunIOError(
+        f"{f} is unreadable ({why}); restore it, or pass --overwrite to start the run afresh"
+    )
+
+
+def _first_line(err: BaseException) -> str:
+    text = str(err).strip().splitlines()
+    return text[0][:200] if text else type(err).__name__
+
+
+def _no_space(err: BaseException) -> bool:
+    """A full disk, as the OS says it (ENOSPC, EDQUOT) or as Orbax's TensorStore does."""
+    if isinstance(err, OSError) and err.errno in (errno.ENOSPC, errno.EDQUOT):
+        return True
+    return "No space left on device" in str(err) or "os_error_code='28'" in str(err)
+
+
+def io_failure(err: BaseException, doing: str, path: Path | str | None = None) -> RunIOError:
+    """``err`` (an OSError, or a library's error about a file) as one line."""
+    where = path or getattr(err, "filename", None) or "?"
+    if _no_space(err):
+        return RunIOError(
+            f"no space left on the device while {doing} {where}; free some space and run the "
+            "same command again: it resumes from the last good checkpoint"
+        )
+    code = getattr(err, "errno", None)
+    cause = getattr(err, "strerror", None) or _first_line(err)
+    if code in (errno.EACCES, errno.EPERM, errno.EROFS):
+        advice = "make it writable, or choose another --runs (RUNS=...)"
+    elif code in (errno.ENOENT, errno.ENOTDIR):
+        advice = "a folder on the way is missing or is a file: check --runs (RUNS=...)"
+    else:
+        advice = "run the same command again once that is fixed"
+    return RunIOError(f"{doing} {where} failed ({cause}); {advice}")
+
+
+def _read_json(f: Path) -> dict:
+    try:
+        data = json.loads(f.read_text())
+    except (ValueError, UnicodeDecodeError) as err:
+        raise unreadable(f, f"not JSON: {_first_line(err)}") from None
+    except OSError as err:
+        raise unreadable(f, err.strerror or _first_line(err)) from None
+    if not isinstance(data, dict):
+        raise unreadable(f, "not a JSON object")
+    return data
+
+
 def read_record(path: Path) -> dict:
     """The whole of ``path``'s config.json (config, version, record, resumes)."""
-    return json.loads((path / "config.json").read_text())
+    data = _read_json(path / "config.json")
+    if not isinstance(data.get("config"), dict):
+        raise unreadable(path / "config.json", "it holds no 'config'")
+    return data
 
 
 def read_config(path: Path) -> dict | None:
-    f = path / "config.json"
-    return json.loads(f.read_text())["config"] if f.exists() else None
+    """The saved config of ``path``'s run, or None if there is none; an unreadable or truncated
+    config.json is a :class:`RunIOError`."""
+    return read_record(path)["config"] if (path / "config.json").exists() else None
+
+
+def read_json(f: Path) -> dict | None:
+    """A result file (eval.json, ...), or None if absent; unreadable: :class:`RunIOError`."""
+    return _read_json(f) if f.exists() else None
 
 
 class MetricsLog:
@@ -75,22 +146,29 @@ class MetricsLog:
         from tensorboardX import SummaryWriter
 
         self.csv_path = path / "metrics.csv"
-        rows = []
-        if resume_update and self.csv_path.exists():
-            with self.csv_path.open() as f:
-                rows = [r for r in csv.DictReader(f) if int(r["update"]) <= resume_update]
+        rows = read_metrics(path) if resume_update and self.csv_path.exists() else []
         # Rows written after the checkpoint we resume from are dropped: they will be redone.
-        self._file = self.csv_path.open("w", newline="")
+        # The file is rewritten whole or not at all, then appended to.
+        rows = [r for r in rows if int(r["update"]) <= resume_update]
+        text = io.StringIO()
+        out = csv.DictWriter(text, fieldnames=CSV_FIELDS)
+        out.writeheader()
+        out.writerows({k: r.get(k, "") for k in CSV_FIELDS} for r in rows)
+        try:
+            record.write_text(self.csv_path, text.getvalue())
+            self._file = self.csv_path.open("a", newline="")
+        except OSError as err:
+            raise io_failure(err, "writing", self.csv_path) from err
         self._csv = csv.DictWriter(self._file, fieldnames=CSV_FIELDS)
-        self._csv.writeheader()
-        self._csv.writerows(rows)
-        self._file.flush()
         self._tb = SummaryWriter(str(path / "tb"), purge_step=resume_update + 1)
 
     def write(self, row: dict) -> None:
         clean = {k: row.get(k, "") for k in CSV_FIELDS}
-        self._csv.writerow(clean)
-        self._file.flush()
+        try:
+            write_row(self._csv, self._file, clean)
+        except OSError as err:
+            doing = f"writing update {row['update']}'s row to"
+            raise io_failure(err, doing, self.csv_path) from err
         step = int(row["env_steps"])
         for k, v in clean.items():
             if k not in ("update", "env_steps") and isinstance(v, float | int) and math.isfinite(v):
@@ -101,9 +179,61 @@ class MetricsLog:
         self._tb.close()
 
 
+def write_row(writer: csv.DictWriter, file, row: dict) -> None:
+    """One metrics row, flushed to the file (the tests replace it to fill the disk)."""
+    writer.writerow(row)
+    file.flush()
+
+
 def read_metrics(path: Path) -> list[dict]:
-    with (path / "metrics.csv").open() as f:
-        return list(csv.DictReader(f))
+    """metrics.csv's rows. A last line cut short by a crash (no newline, or missing fields) is
+    left out, so a resumed run redoes it; an unreadable file is a :class:`RunIOError`."""
+    f = path / "metrics.csv"
+    try:
+        text = f.read_text()
+    except (OSError, UnicodeDecodeError) as err:
+        raise unreadable(f, getattr(err, "strerror", None) or _first_line(err)) from None
+    lines = text.splitlines(keepends=True)
+    if lines and not lines[-1].endswith("\n"):
+        lines = lines[:-1]  # cut short by a crash
+    reader = csv.DictReader(lines)
+    if lines and (reader.fieldnames is None or "update" not in reader.fieldnames):
+        raise unreadable(f, "no header with an 'update' column")
+    rows = []
+    for i, r in enumerate(reader, start=2):
+        if None in r or any(v is None for v in r.values()) or not r["update"].isdigit():
+            if i == len(lines):
+                break  # the last line, cut short
+            raise unreadable(f, f"line {i} is not a metrics row")
+        rows.append(r)
+    return rows
+
+
+@contextlib.contextmanager
+def _quiet_failures():
+    """Orbax's and TensorStore's threads print each failure of a write (absl's log, and the
+    tracebacks of callbacks on the aborted event loop) before the save raises it: that output
+    is held back and shown only if the save fails and a traceback was asked for
+    (``VRBFN_DEBUG=1``). The raised error itself is what the user sees, as one line."""
+    absl = logging.getLogger("absl")
+    level = absl.level
+    absl.setLevel(logging.CRITICAL)
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as held:
+        os.dup2(held.fileno(), 2)
+        try:
+            yield
+        except BaseException:
+            if os.environ.get("VRBFN_DEBUG", "") not in ("", "0"):
+                held.seek(0)
+                os.write(saved, held.read())
+            raise
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+            absl.setLevel(level)
 
 
 class CheckpointError(RuntimeError):
@@ -123,15 +253,33 @@ class Checkpoints:
         return self._mgr.latest_step()
 
     def save(self, update: int, tree, meta: dict) -> None:
+        """Saves the checkpoint of ``update`` whole, or raises :class:`RunIOError` in one line
+        with nothing of it left behind: the checkpoints before it stay as they were."""
         if "key" in tree:
             tree = {**tree, "key": jax.random.key_data(tree["key"])}
-        self._mgr.save(
-            update,
-            args=ocp.args.Composite(
-                state=ocp.args.StandardSave(tree), meta=ocp.args.JsonSave(meta)
-            ),
-        )
-        self._mgr.wait_until_finished()
+        try:
+            with _quiet_failures():
+                self._mgr.save(
+                    update,
+                    args=ocp.args.Composite(
+                        state=ocp.args.StandardSave(tree), meta=ocp.args.JsonSave(meta)
+                    ),
+                )
+                self._mgr.wait_until_finished()
+        except Exception as err:  # noqa: BLE001 - Orbax raises many kinds for a failed write
+            self._discard_partial()
+            if isinstance(err, OSError) or _no_space(err):
+                doing = f"saving the checkpoint of update {update} in"
+                raise io_failure(err, doing, self.dir) from err
+            raise
+
+    def _discard_partial(self) -> None:
+        """Removes what a failed save left: Orbax's temporary folders, once its threads that
+        may still write into them have stopped."""
+        with _quiet_failures(), contextlib.suppress(Exception):
+            self._mgr.close()
+        for tmp in self.dir.glob("*.orbax-checkpoint-tmp*"):
+            shutil.rmtree(tmp, ignore_errors=True)
 
     def restore(self, update: int, like) -> tuple[dict, dict]:
         if "key" in like:

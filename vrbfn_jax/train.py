@@ -17,7 +17,6 @@ one jitted ``update`` runs here. Everything random derives from ``cfg.seed``:
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import shutil
 import signal
@@ -310,7 +309,12 @@ def _finish(path: Path, ev: dict | None, log, stamp: record.Stamp, **more) -> Ou
 def _refuse_other_config(cfg: C.TrainConfig, path: Path) -> list[str]:
     """The fields where ``path``'s saved run differs from ``cfg`` (none: no run there, or the
     same). A difference without ``--overwrite`` is refused in one line."""
-    saved = rundir.read_config(path)
+    try:
+        saved = rundir.read_config(path)
+    except rundir.RunIOError:
+        if not cfg.overwrite:
+            raise
+        return ["config.json: unreadable"]
     diffs = [] if saved is None else C.differences(saved, C.to_dict(cfg))
     if diffs and not cfg.overwrite:
         raise C.ConfigError(
@@ -327,10 +331,8 @@ MADE = ("record", "train_wall_s")
 def read_eval(path: Path, name: str = "eval.json") -> dict | None:
     """An evaluation's summary of its test episodes (as :func:`run_eval` returns it, without
     its record), or None if ``path`` has no such file."""
-    f = path / name
-    if not f.exists():
-        return None
-    return {k: v for k, v in json.loads(f.read_text()).items() if k not in MADE}
+    data = rundir.read_json(path / name)
+    return None if data is None else {k: v for k, v in data.items() if k not in MADE}
 
 
 def finished(cfg: C.TrainConfig) -> dict | None:
@@ -346,8 +348,11 @@ def train(cfg: C.TrainConfig, log=print, progress: bool | None = None) -> Outcom
     stamp = record.begin()
     cfg = C.validate(cfg)
     path = rundir.run_path(cfg)
-    with lock.hold(path, cfg.break_lock, log):
-        return _train(cfg, path, stamp, log, progress)
+    try:
+        with lock.hold(path, cfg.break_lock, log):
+            return _train(cfg, path, stamp, log, progress)
+    except OSError as err:  # a file of the run that cannot be written: one line, nothing lost
+        raise rundir.io_failure(err, "writing") from err
 
 
 def _clear(path: Path) -> None:
@@ -361,8 +366,19 @@ def _clear(path: Path) -> None:
             child.unlink()
 
 
+def _damaged(path: Path) -> bool:
+    """Whether a file that a resume reads (eval.json, metrics.csv) cannot be read."""
+    try:
+        read_eval(path)
+        if (path / "metrics.csv").exists():
+            rundir.read_metrics(path)
+    except rundir.RunIOError:
+        return True
+    return False
+
+
 def _train(cfg: C.TrainConfig, path: Path, stamp: record.Stamp, log, progress) -> Outcome:
-    if _refuse_other_config(cfg, path):
+    if _refuse_other_config(cfg, path) or (cfg.overwrite and _damaged(path)):
         log(f"--overwrite: removing {path}")
         _clear(path)
     elif (ev := read_eval(path)) is not None:
