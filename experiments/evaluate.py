@@ -25,5 +25,6 @@ def main(argv=None) -> int:
 
     return guard(body, debug)
 
+
 if __name__ == "__main__":
     sys.exit(main())

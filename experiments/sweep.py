@@ -262,16 +262,7 @@ def sweep(sweep_cfg: SweepConfig, train_args: list[str], log=print) -> list[Cell
     names: dict[str, Cell] = {}
     if todo:
         if not ray.is_initialized():
-            address = sweep_cfg.address or os.environ.get("RAY_ADDRESS") or None
-            local = {} if address else {"object_store_memory": 2**28}  # results are small
-            # Workers import experiments.* from this checkout (it is not an installed package):
-            # on a cluster, every node must hold the checkout at this same path.
-            root = str(Path(__file__).resolve().parents[1])
-            env = {"env_vars": {"PYTHONPATH": root}}
-            with warnings.catch_warnings():
-                # JAX warns at any fork; Ray's fork is followed by exec (its own processes).
-                warnings.filterwarnings("ignore", "os.fork", RuntimeWarning)
-                ray.init(address=address, log_to_driver=True, runtime_env=env, **local)
+            start_ray(sweep_cfg.address or os.environ.get("RAY_ADDRESS") or None)
         task = ray.remote(run_cell)
         command = record.invocation().command
         sweep_id = uuid.uuid4().hex[:8]
@@ -323,6 +314,94 @@ def sweep(sweep_cfg: SweepConfig, train_args: list[str], log=print) -> list[Cell
     return ordered
 
 
+ROOT = Path(__file__).resolve().parents[1]
+TOKEN_HELP = (
+    "give the sweep the cluster's token as every node has it: RAY_AUTH_MODE=token "
+    "RAY_AUTH_TOKEN=<token> (`ray get-auth-token` on the head prints it; README, Many runs)"
+)
+
+
+class ClusterError(RuntimeError):
+    """The Ray cluster to join cannot be used: one line that says why and what to do."""
+
+
+def _reachable(address: str) -> None:
+    """A TCP connection to the head's port, in seconds (Ray itself retries for minutes)."""
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    if not host or not port.isdigit():
+        raise ClusterError(f"RAY_ADDRESS / --address {address!r} is not HOST:PORT")
+    try:
+        socket.create_connection((host, int(port)), timeout=5).close()
+    except OSError as err:
+        raise ClusterError(
+            f"no Ray cluster answers at {address} ({err.strerror or err}); start its head "
+            "with `ray start --head --port=PORT` (README, Many runs), or unset RAY_ADDRESS to "
+            "run the sweep on a cluster of its own on this machine"
+        ) from None
+
+
+def _where() -> str:
+    """Runs on a node: imports the project there, as every cell will."""
+    import experiments.sweep  # noqa: F401
+    import vrbfn_jax  # noqa: F401
+
+    return socket.gethostname()
+
+
+def start_ray(address: str | None) -> None:
+    """Starts a local Ray cluster, or joins the one at ``address``: its head answers, takes
+    this driver's token, and every node imports the project from this checkout's path. Each
+    way it can fail is a :class:`ClusterError`, one line (Ray's own retry logs held back)."""
+    import ray
+
+    # Workers import experiments.* from this checkout (it is not an installed package): on a
+    # cluster, every node must hold the checkout at this same path.
+    env = {"env_vars": {"PYTHONPATH": str(ROOT)}}
+    local = {} if address else {"object_store_memory": 2**28}  # results are small
+    if address and address not in ("auto", "local"):
+        _reachable(address)
+    with warnings.catch_warnings(), rundir.held_stderr() as held:
+        # JAX warns at any fork; Ray's fork is followed by exec (its own processes).
+        warnings.filterwarnings("ignore", "os.fork", RuntimeWarning)
+        try:
+            ray.init(address=address, log_to_driver=True, runtime_env=env, **local)
+        except (ray.exceptions.AuthenticationError, ConnectionError) as err:
+            if isinstance(err, ConnectionError) and not any(
+                word in held() for word in ("InvalidAuthToken", "Unauthenticated")
+            ):
+                raise ClusterError(f"could not join the Ray cluster at {address} ({err})") from None
+            gave = os.environ.get("RAY_AUTH_MODE") == "token" and (
+                os.environ.get("RAY_AUTH_TOKEN") or os.environ.get("RAY_AUTH_TOKEN_PATH")
+            )
+            why = "refused this driver's token" if gave else "asks for a token, and none was given"
+            raise ClusterError(f"the Ray cluster at {address} {why}; {TOKEN_HELP}") from None
+    if address:
+        _check_nodes(address)
+
+
+def _check_nodes(address: str) -> None:
+    import ray
+    from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+    probe = ray.remote(num_cpus=0, max_retries=0)(_where)
+    nodes = [n for n in ray.nodes() if n.get("Alive")]
+    refs = [
+        probe.options(
+            scheduling_strategy=NodeAffinitySchedulingStrategy(n["NodeID"], soft=False)
+        ).remote()
+        for n in nodes
+    ]
+    try:
+        ray.get(refs, timeout=300)
+    except Exception as err:  # noqa: BLE001 - a failed import arrives as many kinds of error
+        ray.shutdown()
+        raise ClusterError(
+            f"a node of the Ray cluster at {address} cannot run this project from {ROOT} "
+            f"({_error_line(err)}); every node needs this checkout at this same path, with "
+            "`make install` done"
+        ) from None
+
+
 def _collect(pending: dict, results: dict, bar, log) -> None:
     import ray
     from ray.exceptions import TaskCancelledError
@@ -365,7 +444,11 @@ def main(argv: list[str] | None = None) -> int:
     except C.ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    results = sweep(cfg, train_args, log=lambda m: print(m, flush=True))
+    try:
+        results = sweep(cfg, train_args, log=lambda m: print(m, flush=True))
+    except ClusterError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
     if any(r.status == "interrupted" for r in results):
         return 130
     return 0 if all(r.status in ("finished", "already_done") for r in results) else 1

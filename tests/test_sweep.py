@@ -11,10 +11,14 @@ import json
 import math
 import os
 import re
+import shutil
 import signal
+import socket
 import subprocess
 import sys
+import tempfile
 import time
+import uuid
 import warnings
 from pathlib import Path
 
@@ -278,3 +282,91 @@ def test_a_labelled_variant_lives_apart_and_has_its_own_row(tmp_path, capsys):
     assert t1.paper["cnn-ppo_frozen"]["hgs"] is None  # the paper has no such row
     # A label is part of the config: the unlabelled run is not the labelled one.
     assert C.differences({"label": ""}, {"label": "ppo_frozen"}) == ["label: '' -> 'ppo_frozen'"]
+
+
+# -- an existing cluster, joined as the README says ---------------------------------------------
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def loopback_head():
+    """A Ray head of this test's own on the loopback address, with token authentication on,
+    started as the README's recipe starts one (its ports apart from any other cluster here)."""
+    token = uuid.uuid4().hex
+    temp = tempfile.mkdtemp(prefix="rayhead", dir="/tmp")  # Ray's socket paths must be short
+    env = {**os.environ, "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": token}
+    env["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"  # a single host: stay on loopback
+    port = _free_port()
+    base = 30000 + port % 20000
+    subprocess.run(
+        [
+            str(Path(sys.executable).parent / "ray"),
+            *("start", "--head", "--node-ip-address=127.0.0.1", f"--port={port}"),
+            *("--num-cpus=2", "--disable-usage-stats", f"--temp-dir={temp}"),
+            f"--dashboard-port={_free_port()}",
+            f"--ray-client-server-port={_free_port()}",
+            f"--dashboard-agent-listen-port={_free_port()}",
+            f"--min-worker-port={base}",
+            f"--max-worker-port={base + 200}",
+        ],
+        env=env,
+        check=True,
+        capture_output=True,
+        timeout=180,
+    )
+    try:
+        yield f"127.0.0.1:{port}", token, env
+    finally:
+        import psutil
+
+        mine = [
+            p for p in psutil.process_iter(["cmdline"]) if temp in " ".join(p.info["cmdline"] or [])
+        ]
+        for p in mine:
+            p.terminate()
+        _, alive = psutil.wait_procs(mine, timeout=10)
+        for p in alive:
+            p.kill()
+        shutil.rmtree(temp, ignore_errors=True)
+
+
+def _sweep_cli(tmp_path, env, address, token):
+    env = {**env, "RAY_ADDRESS": address, "RAY_AUTH_TOKEN": token}
+    args = ["--envs", "hgs", "--seeds", "0", "--steps", "384", "--eval-episodes", "2"]
+    args += ["--runs", str(tmp_path / "runs"), "--cpus-per-cell", "1", "--no-sampled", "--", *TINY]
+    return subprocess.run(
+        [sys.executable, "-m", "experiments.sweep", *args],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+
+
+@pytest.mark.slow
+def test_a_sweep_joins_an_existing_cluster_with_its_token(tmp_path, loopback_head):
+    address, token, env = loopback_head
+    wrong = _sweep_cli(tmp_path, env, address, "not-the-token")
+    assert wrong.returncode == 1
+    lines = wrong.stderr.strip().splitlines()
+    assert len(lines) == 1 and "refused this driver's token" in lines[0], wrong.stderr[-2000:]
+    assert "RAY_AUTH_MODE=token RAY_AUTH_TOKEN=" in lines[0]
+    assert not (tmp_path / "runs").exists()
+    ok = _sweep_cli(tmp_path, env, address, token)
+    assert ok.returncode == 0, ok.stderr[-3000:]
+    assert "hgs/vrbfn/seed0: finished: greedy" in ok.stdout
+    assert json.loads((tmp_path / "runs/hgs/vrbfn/seed0/eval.json").read_text())["episodes"] == 2
+
+
+def test_an_unreachable_cluster_is_one_line(tmp_path):
+    env = {k: v for k, v in os.environ.items() if not k.startswith("RAY_")}
+    res = _sweep_cli(tmp_path, env, f"127.0.0.1:{_free_port()}", "any")
+    assert res.returncode == 1
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and "no Ray cluster answers at 127.0.0.1:" in lines[0], res.stderr

@@ -210,30 +210,45 @@ def read_metrics(path: Path) -> list[dict]:
 
 
 @contextlib.contextmanager
-def _quiet_failures():
-    """Orbax's and TensorStore's threads print each failure of a write (absl's log, and the
-    tracebacks of callbacks on the aborted event loop) before the save raises it: that output
-    is held back and shown only if the save fails and a traceback was asked for
-    (``VRBFN_DEBUG=1``). The raised error itself is what the user sees, as one line."""
-    absl = logging.getLogger("absl")
-    level = absl.level
-    absl.setLevel(logging.CRITICAL)
+def held_stderr():
+    """Holds back what this process writes to its stderr (file descriptor 2, so C++ libraries'
+    logs too) inside the block; yields a function that returns it so far. On an exception the
+    held text is written out only if a traceback was asked for (``VRBFN_DEBUG=1``): the error
+    itself, as one line, is what the user sees."""
     sys.stderr.flush()
     saved = os.dup(2)
     with tempfile.TemporaryFile() as held:
+
+        def text() -> str:
+            held.flush()
+            held.seek(0)
+            return held.read().decode(errors="replace")
+
         os.dup2(held.fileno(), 2)
         try:
-            yield
+            yield text
         except BaseException:
             if os.environ.get("VRBFN_DEBUG", "") not in ("", "0"):
-                held.seek(0)
-                os.write(saved, held.read())
+                os.write(saved, text().encode())
             raise
         finally:
             sys.stderr.flush()
             os.dup2(saved, 2)
             os.close(saved)
-            absl.setLevel(level)
+
+
+@contextlib.contextmanager
+def _quiet_failures():
+    """Orbax's and TensorStore's threads print each failure of a write (absl's log, and the
+    tracebacks of callbacks on the aborted event loop) before the save raises it."""
+    absl = logging.getLogger("absl")
+    level = absl.level
+    absl.setLevel(logging.CRITICAL)
+    try:
+        with held_stderr():
+            yield
+    finally:
+        absl.setLevel(level)
 
 
 class CheckpointError(RuntimeError):
