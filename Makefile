@@ -75,6 +75,7 @@ sweep: $(STAMP)
 # The paper's tables and figures from the run directories under results/ (and TABLE_ROOTS).
 tables: $(STAMP)
 	$(PY) -m experiments.aggregate --roots results $(TABLE_ROOTS)
+	$(PY) -m experiments.aggregate --roots results $(TABLE_ROOTS) --policy sample
 
 bench: $(STAMP)
 	$(PY) -m experiments.bench_extract

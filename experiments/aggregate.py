@@ -61,7 +61,9 @@ def build(cfg: AggregateConfig, argv: list[str]) -> list[Path]:
         js.write_text(json.dumps({**stamp, **table.to_json()}, indent=2, default=str) + "\n")
         written += [md, js]
         parts.append(table.markdown())
-    figs = figures.build(_budget(runs, cfg.steps), out / "figures") if cfg.figures else []
+    figs = (
+        figures.build(_budget(runs, cfg.steps), out / "figures", cfg.policy) if cfg.figures else []
+    )
     index = out / f"tables{suffix}.md"
     links = "".join(f"- [{p.name}](figures/{p.name})\n" for p in figs)
     index.write_text(

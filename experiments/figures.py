@@ -13,7 +13,16 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments import tables
+from experiments import stats, tables
+
+# One colour per method in every figure (matplotlib's tab10, in the paper's order); a labelled
+# variant takes its method's colour, dashed.
+COLORS = dict(zip(tables.METHODS, ("C1", "C0", "C2", "C3", "C4", "C5", "C7"), strict=True))
+
+
+def style(row: str) -> dict:
+    method, _, label = row.partition("-")
+    return {"color": COLORS[method], "ls": "--" if label else "-"}
 
 
 def _curve(run: tables.Run) -> tuple[np.ndarray, np.ndarray] | None:
@@ -47,16 +56,17 @@ def training_curves(runs: list[tables.Run], envs, path: Path, title: str) -> Pat
     fig, axes = plt.subplots(1, len(envs), figsize=(4.3 * len(envs), 3.3), squeeze=False)
     drawn = False
     for ax, env in zip(axes[0], envs, strict=True):
-        for m in tables.METHODS:
+        for m in tables.rows_of(runs, (env,)):
             curves = [c for r in runs if (r.env, r.row) == (env, m) and (c := _curve(r))]
             if not curves:
                 continue
             n = min(len(c[0]) for c in curves)
             x = curves[0][0][:n]
             ys = np.stack([c[1][:n] for c in curves])
-            line = ax.plot(x, ys.mean(0), lw=2, label=f"{tables.LABELS[m]} ({len(curves)})")
+            label = f"{tables.row_label(m)} ({len(curves)})"
+            ax.plot(x, ys.mean(0), lw=2, label=label, **style(m))
             if len(curves) > 1:
-                ax.fill_between(x, ys.min(0), ys.max(0), color=line[0].get_color(), alpha=0.2)
+                ax.fill_between(x, ys.min(0), ys.max(0), color=style(m)["color"], alpha=0.2)
             drawn = True
         ax.set_title(env)
         ax.set_xlabel("env steps")
@@ -82,7 +92,7 @@ def noise_curves(runs: list[tables.Run], path: Path) -> Path | None:
     fig, axes = plt.subplots(len(envs), 2, figsize=(8.6, 3.1 * len(envs)), squeeze=False)
     for row, env in zip(axes, envs, strict=True):
         for ax, kind in zip(row, ("gaussian", "salt_pepper"), strict=True):
-            for m in tables.METHODS:
+            for m in tables.rows_of([r for r, _ in studied], (env,)):
                 recs = [s for r, s in studied if (r.env, r.row) == (env, m)]
                 if not recs:
                     continue
@@ -91,7 +101,9 @@ def noise_curves(runs: list[tables.Run], path: Path) -> Path | None:
                     np.mean([s["curves"][kind][i]["eval"]["native_return"]["mean"] for s in recs])
                     for i in range(len(levels))
                 ]
-                ax.plot(levels, means, "o-", label=f"{tables.LABELS[m]} ({len(recs)})")
+                ax.plot(
+                    levels, means, "o", label=f"{tables.row_label(m)} ({len(recs)})", **style(m)
+                )
             ax.set_title(f"{env}: {kind.replace('_', '-')}")
             ax.set_xlabel("sigma" if kind == "gaussian" else "share of pixels")
             ax.set_ylabel("test native return")
@@ -103,9 +115,37 @@ def noise_curves(runs: list[tables.Run], path: Path) -> Path | None:
     return path
 
 
-def build(runs: list[tables.Run], out: Path) -> list[Path]:
+def performance_profile(runs: list[tables.Run], path: Path, policy: str) -> Path | None:
+    """rliable's performance profile of Table 1's normalised scores: for each tau, the share
+    of (seed, task) runs scoring above it, with its 95 % bootstrap band."""
+    scores, _ = tables.normalised_scores(runs, policy, 1_000_000)
+    if not scores:
+        return None
+    plt = _plt()
+    taus = np.linspace(-0.5, 2.0, 101)
+    profiles, bands = stats.performance_profile(scores, taus)
+    fig, ax = plt.subplots(figsize=(6, 3.8))
+    for m in scores:
+        n = scores[m].shape[0]
+        ax.plot(taus, profiles[m], lw=2, label=f"{tables.row_label(m)} ({n} seeds)", **style(m))
+        ax.fill_between(taus, bands[m][0], bands[m][1], color=style(m)["color"], alpha=0.2)
+    ax.axvline(1.0, color="0.5", ls=":", lw=1)
+    ax.set_xlabel("normalised score tau (0: paper's random, 1: paper's VRBFN)")
+    ax.set_ylabel("share of runs with score > tau")
+    ax.set_title(f"Table 1 tasks (dtc, hgs, mwh), {policy} test episodes")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def build(runs: list[tables.Run], out: Path, policy: str = "greedy") -> list[Path]:
     out.mkdir(parents=True, exist_ok=True)
+    suffix = "" if policy == "greedy" else f"_{policy}"
     made = [
+        performance_profile(runs, out / f"profile_table1{suffix}.png", policy),
         training_curves(runs, tables.ENVS_T1, out / "figure9_vizdoom.png", "ViZDoom (Figure 9)"),
         training_curves(
             runs, tables.ENVS_T2, out / "figure10_pybullet.png", "PyBullet (Figure 10)"

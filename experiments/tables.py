@@ -21,6 +21,10 @@ import math
 from collections.abc import Iterable
 from pathlib import Path
 
+import numpy as np
+
+from experiments import stats
+
 ENVS_T1 = ("dtc", "hgs", "mwh")
 ENVS_T2 = ("loc", "reach")
 METHODS = ("cnn", "vrbfn", "cnn_auto", "cnn_rdm", "resnet", "auto", "random")  # the paper's order
@@ -97,6 +101,7 @@ class Run:
     steps: int
     evals: dict  # policy ("greedy", "sample") -> that eval.json
     label: str = ""  # a run variant (``--label``): its own row, "method (label)"
+    machine: str = ""  # the machine type its config.json records (``vrbfn_jax.record``)
 
     @property
     def row(self) -> str:
@@ -112,7 +117,9 @@ def find_runs(roots: Iterable[Path | str]) -> list[Run]:
     for root in map(Path, roots):
         for cfg_file in sorted(root.glob("*/*/seed*/config.json")):
             path = cfg_file.parent
-            cfg = json.loads(cfg_file.read_text())["config"]
+            saved = json.loads(cfg_file.read_text())
+            cfg = saved["config"]
+            machine = (saved.get("record") or {}).get("machine") or saved.get("machine") or {}
             label = cfg.get("label", "")
             row = f"{cfg['method']}-{label}" if label else cfg["method"]
             where = (path.parent.parent.name, path.parent.name, path.name)
@@ -126,7 +133,14 @@ def find_runs(roots: Iterable[Path | str]) -> list[Run]:
             key = (cfg["env"], row, cfg["seed"])
             if evals and key not in out:
                 out[key] = Run(
-                    cfg["env"], cfg["method"], cfg["seed"], path, int(cfg["steps"]), evals, label
+                    cfg["env"],
+                    cfg["method"],
+                    cfg["seed"],
+                    path,
+                    int(cfg["steps"]),
+                    evals,
+                    label,
+                    machine_type(machine),
                 )
     return sorted(out.values(), key=lambda r: (r.env, r.row, r.seed))
 
@@ -152,15 +166,21 @@ def pool(stats: list[dict]) -> dict:
     }
 
 
+def _pick(run: Run, policy: str) -> dict | None:
+    # random's one evaluation (eval.json, uniform actions) stands for every policy.
+    return run.evals.get("greedy" if run.method == "random" else policy)
+
+
 def cell(runs: list[Run], statistic: str, policy: str) -> dict | None:
     """One (env, method) cell from its runs, or None if none has ``policy``'s evaluation."""
-    # random's one evaluation (eval.json, uniform actions) stands for every policy.
-    pick = lambda r: r.evals.get("greedy" if r.method == "random" else policy)  # noqa: E731
-    chosen = [(r, pick(r)) for r in runs if pick(r) is not None]
+    chosen = [(r, _pick(r, policy)) for r in runs if _pick(r, policy) is not None]
     if not chosen:
         return None
     out = pool([{"n": ev["episodes"], **ev[statistic]} for _, ev in chosen])
     out["runs"] = [str(r.path) for r, _ in chosen]
+    out["seed_ids"] = [r.seed for r, _ in chosen]
+    out["seed_ci"] = stats.seed_interval(out["seed_means"])
+    out["machines"] = sorted({r.machine for r, _ in chosen})
     if all("success_rate" in ev for _, ev in chosen):
         n = sum(ev["episodes"] for _, ev in chosen)
         out["success_rate"] = sum(ev["success_rate"] * ev["episodes"] for _, ev in chosen) / n
@@ -181,14 +201,21 @@ class Table:
     text: dict
     paper: dict
     notes: tuple[str, ...] = ()
+    with_paper: bool = True  # each column beside the paper's; False: ours only
 
     def markdown(self) -> str:
-        head = "| | " + " | ".join(f"{c}: ours | {c}: paper" for c in self.columns) + " |"
-        lines = [f"## {self.title}", "", head, "|---" * (1 + 2 * len(self.columns)) + "|"]
+        if self.with_paper:
+            head = "| | " + " | ".join(f"{c}: ours | {c}: paper" for c in self.columns) + " |"
+        else:
+            head = "| | " + " | ".join(self.columns) + " |"
+        width = 1 + (2 if self.with_paper else 1) * len(self.columns)
+        lines = [f"## {self.title}", "", head, "|---" * width + "|"]
         for r, label in zip(self.rows, self.row_labels, strict=True):
             row = [label]
             for c in self.columns:
-                row += [self.text[r][c], _fmt_paper(self.paper.get(r, {}).get(c))]
+                row.append(self.text[r][c])
+                if self.with_paper:
+                    row.append(_fmt_paper(self.paper.get(r, {}).get(c)))
             lines.append("| " + " | ".join(row) + " |")
         lines += ["", *self.notes]
         return "\n".join(lines) + "\n"
@@ -206,13 +233,34 @@ def _seeds(c: dict) -> str:
     return f"({c['seeds']} seed{'s' if c['seeds'] > 1 else ''}{spread})"
 
 
+def machine_type(m: dict) -> str:
+    from vrbfn_jax import record
+
+    return record.machine_type(m) if m.get("cpu") else "not recorded"
+
+
+def machine_id(kind: str) -> str:
+    """A machine type's short name in a cell: its hash; ``<model>?`` for a run that recorded
+    its CPU model but not its flags; ``?`` for one that recorded neither."""
+    if kind.endswith("[flags unknown]"):
+        words = [w for w in kind.replace("(R)", "").split() if w[0].isupper() and w != "Intel"]
+        return (words[0] if words else "cpu") + "?"
+    return kind[kind.rindex("[") + 1 : -1] if kind.endswith("]") and "[" in kind else "?"
+
+
 def _fmt_cell(c: dict | None) -> str:
     if c is None:
         return "no run"
     text = f"{_num(c['mean'])} +- {_num(c['std'])}"
     if "success_rate" in c:
         text += f", {c['success_rate']:.0%} successes"
-    return f"{text} {_seeds(c)}"
+    text = f"{text} {_seeds(c)}"
+    if c.get("seed_ci"):
+        ci = c["seed_ci"]
+        text += f"; seeds' mean {_num(ci['mean'])} [{_num(ci['low'])}, {_num(ci['high'])}]"
+    if c.get("machines"):
+        text += " on " + ", ".join(machine_id(k) for k in c["machines"])
+    return text
 
 
 def _fmt_paper(p: tuple | None) -> str:
@@ -258,13 +306,30 @@ def _by_method(paper_by_env: dict, envs, methods) -> dict:
     return {m: {e: paper_by_env.get(e, {}).get(m) for e in envs} for m in methods}
 
 
-def _notes(policy: str, steps: int | None) -> tuple[str, ...]:
+def _notes(policy: str, steps: int | None, cells: dict | None = None) -> tuple[str, ...]:
     budget = "any budget" if steps is None else f"{steps:,} training steps"
-    return (
+    notes = [
         f"Ours: {policy} test episodes, runs at {budget}; mean +- std over the pooled episodes of "
         "every seed (the paper's reading), with the number of seeds and the std of the per-seed "
-        "means. Random action: uniform random actions, one evaluation per seed.",
+        "means; then the mean of the per-seed means with its 95 % stratified bootstrap interval "
+        f"over seeds (rliable, {stats.REPS:,} resamples, bootstrap seed {stats.BOOTSTRAP_SEED}), "
+        "and the machine types the seeds ran on. Random action: uniform random actions, one "
+        "evaluation per seed."
+    ]
+    kinds = sorted(
+        {k for row in (cells or {}).values() for c in row.values() if c for k in c["machines"]}
     )
+    if kinds:
+        legend = "; ".join(
+            f"{machine_id(k)}: {k.removesuffix(' [flags unknown]')}"
+            + (", its flags not recorded" if k.endswith("[flags unknown]") else "")
+            for k in kinds
+            if machine_id(k) != "?"
+        )
+        if any(machine_id(k) == "?" for k in kinds):
+            legend += ("; " if legend else "") + "?: a run that recorded no machine"
+        notes.append(f"Machine types (CPU model and the flags XLA compiles for): {legend}.")
+    return tuple(notes)
 
 
 def _results_table(name, title, envs, runs, policy, steps) -> Table:
@@ -279,7 +344,7 @@ def _results_table(name, title, envs, runs, policy, steps) -> Table:
         cells,
         _text(cells),
         _by_method(PAPER, envs, rows),
-        _notes(policy, steps),
+        _notes(policy, steps, cells),
     )
 
 
@@ -293,6 +358,84 @@ def table2(runs: list[Run], policy: str = "greedy", steps: int | None = 1_000_00
     """The paper's Table 2: PyBullet tasks; loc's native return, reach's outcome (+1/-1)."""
     title = "Table 2: PyBullet tasks: loc native return, reach outcome (+1 success, -1 failure)"
     return _results_table("table2", title, ENVS_T2, runs, policy, steps)
+
+
+# -- across the three ViZDoom tasks, on normalised scores (rliable) ---------------------------
+
+
+def normalised_scores(
+    runs: list[Run], policy: str, steps: int | None
+) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+    """Per row, the normalised per-seed scores ``[seeds, 3]`` of dtc, hgs and mwh, on the seeds
+    that it has on all three (at least 2); and for the other rows, why they are left out."""
+    scores, missing = {}, {}
+    for row in rows_of(runs, ENVS_T1):
+        by_env = {}
+        for e in ENVS_T1:
+            here = _budget([r for r in runs if (r.env, r.row) == (e, row)], steps)
+            by_env[e] = {r.seed: ev[STATISTIC[e]]["mean"] for r in here if (ev := _pick(r, policy))}
+        common = sorted(set.intersection(*(set(v) for v in by_env.values())))
+        if len(common) < 2:
+            have = ", ".join(f"{e} {len(v)}" for e, v in by_env.items())
+            missing[row] = f"seeds per task: {have}; needs 2 or more on all three"
+            continue
+        rand, ref = (lambda e: PAPER[e]["random"][0]), (lambda e: PAPER[e]["vrbfn"][0])
+        scores[row] = np.array(
+            [[stats.normalise(by_env[e][s], rand(e), ref(e)) for e in ENVS_T1] for s in common]
+        )
+    return scores, missing
+
+
+def _fmt_ci(x: dict) -> str:
+    return f"{x['value']:.2f} [{x['low']:.2f}, {x['high']:.2f}]"
+
+
+def table1_across(runs: list[Run], policy: str = "greedy", steps: int | None = 1_000_000) -> Table:
+    """Table 1 across its three tasks, as rliable reads few seeds: IQM and mean of normalised
+    scores with stratified bootstrap intervals, and the probability that VRBFN improves on
+    each method."""
+    scores, missing = normalised_scores(runs, policy, steps)
+    est = stats.across_tasks(scores, "vrbfn") if "vrbfn" in scores else {}
+    columns = ("IQM", "mean", "P(VRBFN > it)", "seeds")
+    rows = tuple(r for r in rows_of(runs, ENVS_T1) if r in est)
+    text = {
+        r: {
+            "IQM": _fmt_ci(est[r]["iqm"]),
+            "mean": _fmt_ci(est[r]["mean"]),
+            "P(VRBFN > it)": _fmt_ci(est[r]["p_reference_better"])
+            if "p_reference_better" in est[r]
+            else "-",
+            "seeds": f"{est[r]['seeds']} on each task",
+        }
+        for r in rows
+    }
+    notes = [
+        "Normalised score per seed and task: (score - paper's random) / (paper's VRBFN - "
+        "paper's random), so 0 is the paper's random agent and 1 the paper's VRBFN; "
+        f"{policy} test episodes. IQM: the interquartile mean over every (seed, task); "
+        "P(VRBFN > it): the probability that a VRBFN run beats a run of that method on a task "
+        "(Mann-Whitney), averaged over tasks. 95 % stratified bootstrap intervals (rliable, "
+        f"{stats.REPS:,} resamples, bootstrap seed {stats.BOOTSTRAP_SEED}); each method on the "
+        "seeds it has on all three tasks."
+    ]
+    if missing:
+        notes.append(
+            "Not yet on all three tasks: "
+            + "; ".join(f"{row_label(r)} ({why})" for r, why in missing.items())
+            + "."
+        )
+    return Table(
+        "table1_across",
+        "Table 1 across its tasks: normalised scores, intervals for few seeds",
+        rows,
+        tuple(row_label(r) for r in rows),
+        columns,
+        est,
+        text,
+        {},
+        tuple(notes),
+        with_paper=False,
+    )
 
 
 # -- the studies (section 7), read from each run's study_<name>.json -------------------------
@@ -496,6 +639,7 @@ def table5(runs: list[Run], policy: str = "greedy", steps: int | None = 1_000_00
 
 BUILDERS = {
     "table1": table1,
+    "table1_across": table1_across,
     "table2": table2,
     "table3": table3,
     "table4": table4,

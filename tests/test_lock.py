@@ -5,6 +5,7 @@ import os
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -144,4 +145,16 @@ def test_an_unreadable_lock_is_named(tmp_path):
         lock.check(tmp_path)
     f = lock.acquire(tmp_path, break_lock=True, log=lambda m: None)
     assert json.loads(f.read_text())["pid"] == os.getpid()
+    lock.release(f)
+
+
+def test_a_shared_cache_waits_for_its_holder(tmp_path):
+    # auto's pretraining cache: a second auto run waits for the first rather than refusing.
+    holder = _holder_process(tmp_path)
+    threading.Timer(1.5, holder.kill).start()
+    logs = []
+    f = lock.acquire(tmp_path, log=logs.append, wait=True)
+    holder.wait()
+    assert logs[0].startswith(f"waiting for pid {holder.pid} on host {socket.gethostname()}")
+    assert any("taking over" in m for m in logs[1:])  # the holder died: its lock is stale
     lock.release(f)

@@ -250,8 +250,13 @@ def test_aggregate_pools_the_seeds_as_computed_by_hand(tmp_path):
     argv = ["--roots", str(root), "--out", str(out), "--tables", "table1"]
     assert aggregate.main(argv) == 0
     md = (out / "table1.md").read_text()
-    row = "| VRBFN | 4 +- 1.63 (1 seed) | 18.7 +- 3.7 | 4 +- 2.24 (2 seeds; seed means sd 2.83) |"
-    assert row in md
+    kind = tables.machine_id(tables.machine_type(record.machine()))
+    row = (
+        f"| VRBFN | 4 +- 1.63 (1 seed) on {kind} | 18.7 +- 3.7 | 4 +- 2.24 (2 seeds; seed means "
+        f"sd 2.83); seeds' mean 4 [2, 6] on {kind} |"
+    )
+    assert row in md, md
+    assert f"Machine types (CPU model and the flags XLA compiles for): {kind}: " in md
     assert "| CNN | no run | 10.5 +- 4.8 | no run |" in md
     js = json.loads((out / "table1.json").read_text())
     assert js["cells"]["vrbfn"]["hgs"]["seeds"] == 2 and "commit" in js

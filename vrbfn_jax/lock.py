@@ -22,6 +22,7 @@ import contextlib
 import datetime
 import json
 import os
+import shutil
 import socket
 import time
 from collections.abc import Callable, Iterator
@@ -225,6 +226,17 @@ def release(f: Path) -> None:
             d.rmdir()
         except OSError:
             break
+
+
+def clear(path: Path) -> None:
+    """Empties a directory that this process holds, but for its lock (``--overwrite``)."""
+    for child in path.iterdir():
+        if child.name == NAME:
+            continue
+        if child.is_dir() and not child.is_symlink():
+            shutil.rmtree(child)
+        else:
+            child.unlink()
 
 
 @contextlib.contextmanager

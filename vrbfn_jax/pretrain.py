@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import shutil
 import sys
 import time
 from pathlib import Path
@@ -33,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from vrbfn_jax import cnn, record, rundir
+from vrbfn_jax import cnn, lock, record, rundir
 from vrbfn_jax import config as C
 from vrbfn_jax.envs.vector import VectorEnv
 
@@ -126,10 +125,9 @@ def gather_frames(
 
 def _refuse_or_reset(path: Path, cfg: C.TrainConfig, log) -> None:
     want = cache_config(cfg)
-    f = path / "config.json"
-    if not f.exists():
+    saved = rundir.read_config(path)
+    if saved is None:
         return
-    saved = json.loads(f.read_text())["config"]
     diffs = C.differences(saved, want)
     if not diffs:
         return
@@ -140,7 +138,7 @@ def _refuse_or_reset(path: Path, cfg: C.TrainConfig, log) -> None:
             "--auto.seed or --runs"
         )
     log(f"--overwrite: removing the pretraining cache {path}")
-    shutil.rmtree(path)
+    lock.clear(path)
 
 
 def _split(frames: np.ndarray, heldout: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -166,7 +164,15 @@ def _read_losses(path: Path) -> dict | None:
 
 def ensure(cfg: C.TrainConfig, log=print, progress: bool | None = None) -> Path:
     """Pre-trains ``cfg``'s autoencoder until :func:`stop_epoch` unless the cache holds that
-    pass already (a cache trained further serves it as it is). Returns the cache path."""
+    pass already (a cache trained further serves it as it is). Returns the cache path.
+
+    The cache is shared by every PPO seed: one command builds it at a time, holding its lock;
+    another auto run waits for it (a sweep's auto cells start together), then reuses it."""
+    with lock.hold(cache_path(cfg), cfg.break_lock, log, wait=True):
+        return _ensure(cfg, log, progress)
+
+
+def _ensure(cfg: C.TrainConfig, log, progress: bool | None) -> Path:
     stamp = record.begin()
     path = cache_path(cfg)
     _refuse_or_reset(path, cfg, log)

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import shutil
 import signal
 import sys
 import time
@@ -355,17 +354,6 @@ def train(cfg: C.TrainConfig, log=print, progress: bool | None = None) -> Outcom
         raise rundir.io_failure(err, "writing") from err
 
 
-def _clear(path: Path) -> None:
-    """Empties a run directory but for its lock, which this command holds."""
-    for child in path.iterdir():
-        if child.name == lock.NAME:
-            continue
-        if child.is_dir() and not child.is_symlink():
-            shutil.rmtree(child)
-        else:
-            child.unlink()
-
-
 def _damaged(path: Path) -> bool:
     """Whether a file that a resume reads (eval.json, metrics.csv) cannot be read."""
     try:
@@ -380,7 +368,7 @@ def _damaged(path: Path) -> bool:
 def _train(cfg: C.TrainConfig, path: Path, stamp: record.Stamp, log, progress) -> Outcome:
     if _refuse_other_config(cfg, path) or (cfg.overwrite and _damaged(path)):
         log(f"--overwrite: removing {path}")
-        _clear(path)
+        lock.clear(path)
     elif (ev := read_eval(path)) is not None:
         log(f"{path} is already trained and evaluated; not retraining.")
         if ev.get("episodes"):

@@ -1,0 +1,125 @@
+"""Statistics made for few seeds, by ``rliable`` (Agarwal et al., NeurIPS 2021).
+
+Three to five seeds per cell make a mean +- std say little; these say how sure it is:
+
+- per task and method, the mean of the per-seed means with a 95 % stratified bootstrap interval
+  over the seeds (:func:`seed_interval`);
+- across the three ViZDoom tasks, on scores normalised by the paper's own numbers,
+  ``(score - paper's random) / (paper's VRBFN - paper's random)`` (1 is the paper's VRBFN, 0 its
+  random agent): the interquartile mean and the mean, each with a stratified bootstrap interval,
+  and the probability that VRBFN improves on each method (:func:`across_tasks`);
+- the performance profile of those normalised scores (:func:`performance_profile`).
+
+Every bootstrap draws from its own fixed seed (:data:`BOOTSTRAP_SEED`), so the same runs give
+the same intervals, to the last digit.
+"""
+
+from __future__ import annotations
+
+import contextlib
+
+import numpy as np
+
+REPS = 2_000  # resamples per interval: each is a Python call of the statistic (arch)
+BOOTSTRAP_SEED = 0
+CONFIDENCE = 0.95
+
+
+def _rng() -> np.random.RandomState:
+    return np.random.RandomState(BOOTSTRAP_SEED)
+
+
+def _estimates(scores, func):
+    """rliable's stratified bootstrap intervals, from the fixed seed."""
+    import warnings
+
+    from rliable import library
+
+    with warnings.catch_warnings(), _global_seed():
+        # arch prefers a Generator; rliable hands it a RandomState, which it still honours.
+        warnings.filterwarnings("ignore", "random_state is deprecated", FutureWarning)
+        return library.get_interval_estimates(
+            scores, func, reps=REPS, confidence_interval_size=CONFIDENCE, random_state=_rng()
+        )
+
+
+@contextlib.contextmanager
+def _global_seed():
+    """rliable's stratified resampling of several tasks draws from numpy's global generator,
+    not from the ``random_state`` it is given: that generator is seeded for the call, and put
+    back as it was after."""
+    before = np.random.get_state()  # noqa: NPY002 - rliable reads the legacy global one
+    np.random.seed(BOOTSTRAP_SEED)  # noqa: NPY002
+    try:
+        yield
+    finally:
+        np.random.set_state(before)  # noqa: NPY002
+
+
+def seed_interval(means: list[float]) -> dict | None:
+    """``{"mean", "low", "high"}``: the mean of the per-seed means and its 95 % bootstrap
+    interval over seeds; None for fewer than 2 seeds (no interval to draw)."""
+    from rliable import metrics
+
+    if len(means) < 2:
+        return None
+    scores = {"cell": np.asarray(means, np.float64)[:, None]}  # [seeds, 1 task]
+    point, ci = _estimates(scores, lambda x: np.array([metrics.aggregate_mean(x)]))
+    return {
+        "mean": float(point["cell"][0]),
+        "low": float(ci["cell"][0, 0]),
+        "high": float(ci["cell"][1, 0]),
+    }
+
+
+def normalise(score: float, random: float, reference: float) -> float:
+    """``(score - random) / (reference - random)``: 0 the random agent, 1 the reference."""
+    return (score - random) / (reference - random)
+
+
+def across_tasks(scores: dict[str, np.ndarray], reference: str) -> dict:
+    """``scores[method]``: normalised per-seed scores ``[seeds, tasks]`` (a method's own seed
+    count, the same on every task). Returns per method its IQM and mean with 95 % stratified
+    bootstrap intervals, and ``P(reference > method)`` with its interval."""
+    from rliable import metrics
+
+    def iqm_mean(x):
+        return np.array([metrics.aggregate_iqm(x), metrics.aggregate_mean(x)])
+
+    point, ci = _estimates(scores, iqm_mean)
+    out = {}
+    for m, x in scores.items():
+        out[m] = {
+            "seeds": int(x.shape[0]),
+            "iqm": {
+                "value": float(point[m][0]),
+                "low": float(ci[m][0, 0]),
+                "high": float(ci[m][1, 0]),
+            },
+            "mean": {
+                "value": float(point[m][1]),
+                "low": float(ci[m][0, 1]),
+                "high": float(ci[m][1, 1]),
+            },
+        }
+    pairs = {m: [scores[reference], x] for m, x in scores.items() if m != reference}
+    if pairs:
+        p_point, p_ci = _estimates(
+            pairs, lambda x, y: np.array([metrics.probability_of_improvement(x, y)])
+        )
+        for m in pairs:
+            out[m]["p_reference_better"] = {
+                "value": float(p_point[m][0]),
+                "low": float(p_ci[m][0, 0]),
+                "high": float(p_ci[m][1, 0]),
+            }
+    return out
+
+
+def performance_profile(scores: dict[str, np.ndarray], taus: np.ndarray):
+    """rliable's score distributions: ``(profiles, intervals)``, each per method over ``taus``
+    (the share of runs whose normalised score exceeds each tau)."""
+    from rliable import library
+
+    with _global_seed():  # its bootstrap takes no seed of its own
+        return library.create_performance_profile(scores, taus, reps=2000)
