@@ -151,7 +151,7 @@ def test_an_unreadable_lock_is_named(tmp_path):
 def test_a_shared_cache_waits_for_its_holder(tmp_path):
     # auto's pretraining cache: a second auto run waits for the first rather than refusing.
     holder = _holder_process(tmp_path)
-    threading.Timer(1.5, holder.kill).start()
+    threading.Timer(1.5, holder.kill).start()  # left unreaped a while: a zombie is not alive
     logs = []
     f = lock.acquire(tmp_path, log=logs.append, wait=True)
     holder.wait()

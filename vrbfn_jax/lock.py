@@ -42,13 +42,18 @@ class RunLocked(ConfigError):
     """The directory is another command's: one line that names the holder and what to do."""
 
 
-def _proc_start(pid: int) -> str | None:
-    """The process's start time in clock ticks since boot (tells a reused pid apart)."""
+def _proc_stat(pid: int) -> list[str] | None:
+    """The fields of ``/proc/<pid>/stat`` after the command name (state first)."""
     try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     except OSError:
         return None
-    return stat.rsplit(")", 1)[1].split()[19]
+
+
+def _proc_start(pid: int) -> str | None:
+    """The process's start time in clock ticks since boot (tells a reused pid apart)."""
+    stat = _proc_stat(pid)
+    return stat[19] if stat else None
 
 
 def _boot_id() -> str | None:
@@ -83,8 +88,11 @@ def alive(holder: dict) -> bool:
         return False
     except PermissionError:
         pass
+    stat = _proc_stat(pid)
+    if stat is not None and stat[0] in ("Z", "X"):  # exited, not yet reaped by its parent
+        return False
     start = holder.get("start")
-    return start is None or _proc_start(pid) in (None, start)
+    return start is None or stat is None or stat[19] == start
 
 
 def _read(f: Path) -> dict | None:
