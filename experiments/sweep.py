@@ -204,14 +204,21 @@ def _error_line(err: BaseException) -> str:
     return f"{type(cause).__name__}: {text[-1] if text else ''}"[:500]
 
 
+_dashboard: str | None = None  # this sweep's cluster's dashboard, whose state API counts attempts
+
+
 def _attempts(names: dict[str, Cell]) -> dict[Cell, int]:
     """How many times Ray started each cell's task (from its state API; {} if unreachable)."""
     try:
         from ray.util.state import list_tasks
 
+        # This sweep's own cluster, not whichever one Ray would find first on this machine.
+        where = {"address": f"http://{_dashboard}"} if _dashboard else {}
         seen: dict[Cell, int] = {}
         for name, cell in names.items():
-            tasks = list_tasks(filters=[("name", "=", name)], raise_on_missing_output=False)
+            tasks = list_tasks(
+                filters=[("name", "=", name)], raise_on_missing_output=False, **where
+            )
             seen[cell] = max((t.attempt_number for t in tasks), default=0) + 1
         return seen
     except Exception:  # noqa: BLE001 - a report, never a reason to fail the sweep
@@ -364,7 +371,7 @@ def start_ray(address: str | None) -> None:
         # JAX warns at any fork; Ray's fork is followed by exec (its own processes).
         warnings.filterwarnings("ignore", "os.fork", RuntimeWarning)
         try:
-            ray.init(address=address, log_to_driver=True, runtime_env=env, **local)
+            context = ray.init(address=address, log_to_driver=True, runtime_env=env, **local)
         except (ray.exceptions.AuthenticationError, ConnectionError) as err:
             if isinstance(err, ConnectionError) and not any(
                 word in held() for word in ("InvalidAuthToken", "Unauthenticated")
@@ -375,6 +382,8 @@ def start_ray(address: str | None) -> None:
             )
             why = "refused this driver's token" if gave else "asks for a token, and none was given"
             raise ClusterError(f"the Ray cluster at {address} {why}; {TOKEN_HELP}") from None
+    global _dashboard
+    _dashboard = getattr(context, "dashboard_url", None) or None
     if address:
         _check_nodes(address)
 

@@ -129,7 +129,8 @@ def test_smoke_run_writes_every_artefact(tmp_path):
     # A finished run is not retrained: it says so and reports its eval.
     logs = []
     again = T.train(cfg, log=logs.append, progress=False)
-    assert again.status == "already_done" and again.eval == ev
+    assert again.status == "already_done" and again.eval == out.eval
+    assert again.eval == {k: v for k, v in ev.items() if k not in T.MADE}  # the file, unmade
     assert any("not retraining" in m for m in logs)
 
     # Re-evaluation with the sampling policy, without retraining.
