@@ -43,12 +43,13 @@ def build(cfg: AggregateConfig, argv: list[str]) -> list[Path]:
     runs = tables.find_runs(cfg.roots)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    # Tables are derived from the records of their runs, not results of their own: they name
-    # the command and the commit only, so that the same runs rebuild them byte for byte.
+    # Tables are derived from their runs' records: the markdown names the command and the
+    # commit only, so that the same runs rebuild it byte for byte; the JSON adds the machine.
     commit, dirty = record.code_version()
     stamp = {
         "command": " ".join(["python -m experiments.aggregate", *argv]),
         "commit": commit + ("-dirty" if dirty else ""),
+        "machine": record.machine(),  # in the JSON only: the markdown stays the same anywhere
     }
     suffix = "" if cfg.policy == "greedy" else f"_{cfg.policy}"
     made = f"Made by `{stamp['command']}` at `{stamp['commit']}` from {len(runs)} run directories."

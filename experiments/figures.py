@@ -41,6 +41,13 @@ def _curve(run: tables.Run) -> tuple[np.ndarray, np.ndarray] | None:
     return x, smooth
 
 
+def _save(fig, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    _plt().close(fig)
+    return path
+
+
 def _plt():
     import matplotlib
 
@@ -109,16 +116,13 @@ def noise_curves(runs: list[tables.Run], path: Path) -> Path | None:
             ax.set_ylabel("test native return")
             ax.grid(alpha=0.3)
             ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def performance_profile(runs: list[tables.Run], path: Path, policy: str) -> Path | None:
     """rliable's performance profile of Table 1's normalised scores: for each tau, the share
     of (seed, task) runs scoring above it, with its 95 % bootstrap band."""
-    scores, _ = tables.normalised_scores(runs, policy, 1_000_000)
+    scores, _ = tables.normalised_scores(runs, policy, None)  # runs at the budget already
     if not scores:
         return None
     plt = _plt()
@@ -135,10 +139,7 @@ def performance_profile(runs: list[tables.Run], path: Path, policy: str) -> Path
     ax.set_title(f"Table 1 tasks (dtc, hgs, mwh), {policy} test episodes")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def build(runs: list[tables.Run], out: Path, policy: str = "greedy") -> list[Path]:
