@@ -24,7 +24,7 @@ CPUS_PER_CELL ?= 2
 # Every result records the command line as typed (vrbfn_jax/record.py reads it from here).
 export VRBFN_COMMAND := $(strip make $(MAKECMDGOALS) $(MAKEOVERRIDES))
 
-.PHONY: install test exp sweep tables bench bench-peers install-gpu tensorboard lab lint format notebooks lock clean
+.PHONY: install test test-fast exp sweep tables bench bench-peers install-gpu tensorboard lab lint format notebooks lock clean
 
 install: $(STAMP)
 
@@ -40,7 +40,7 @@ $(PEERS): $(STAMP)
 	@touch $@
 
 bench-peers: $(PEERS)
-	$(PY) -m experiments.bench_peers
+	$(PY) -m experiments.bench.peers
 
 # jax's CUDA plugin, on a machine with an NVIDIA GPU and driver (jax then runs there by itself).
 install-gpu: $(STAMP)
@@ -58,8 +58,13 @@ tensorboard: $(VIZ)
 lab: $(VIZ)
 	PYTHONPATH=$(CURDIR) $(VENV)/bin/jupyter lab notebooks/ $(if $(filter 0,$(shell id -u)),--allow-root)
 
+# The whole suite, on every core (CI and the README's command). test-fast leaves out the tests
+# marked slow (more than about 10 s each), for the edit loop.
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n auto
+
+test-fast: $(STAMP)
+	$(PY) -m pytest -q -n auto -m "not slow"
 
 exp: $(STAMP)
 	$(PY) -m experiments.train --env $(ENV) --seed $(SEED) --method $(METHOD) \
@@ -78,11 +83,11 @@ tables: $(STAMP)
 	$(PY) -m experiments.aggregate --roots results $(TABLE_ROOTS) --policy sample
 
 bench: $(STAMP)
-	$(PY) -m experiments.bench_extract
-	$(PY) -m experiments.bench_ppo
-	$(PY) -m experiments.bench_envs
-	$(PY) -m experiments.bench_train
-	$(PY) -m experiments.bench_methods
+	$(PY) -m experiments.bench.extract
+	$(PY) -m experiments.bench.ppo
+	$(PY) -m experiments.bench.envs
+	$(PY) -m experiments.bench.train
+	$(PY) -m experiments.bench.methods
 
 lint: $(STAMP)
 	$(PY) -m ruff format --check .

@@ -18,7 +18,7 @@ import json
 import sys
 from pathlib import Path
 
-from experiments import figures, tables
+from experiments.reports import figures, tables
 
 
 @dataclasses.dataclass(frozen=True)

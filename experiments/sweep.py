@@ -355,15 +355,20 @@ def _where() -> str:
     return socket.gethostname()
 
 
-def start_ray(address: str | None) -> None:
+def start_ray(address: str | None, setup_hook: str | None = None) -> None:
     """Starts a local Ray cluster, or joins the one at ``address``: its head answers, takes
     this driver's token, and every node imports the project from this checkout's path. Each
-    way it can fail is a :class:`ClusterError`, one line (Ray's own retry logs held back)."""
+    way it can fail is a :class:`ClusterError`, one line (Ray's own retry logs held back).
+
+    ``setup_hook``: a ``"module.function"`` that every worker process calls as it starts
+    (Ray's ``worker_process_setup_hook``), to instrument the cells (the tests' faults)."""
     import ray
 
     # Workers import experiments.* from this checkout (it is not an installed package): on a
     # cluster, every node must hold the checkout at this same path.
     env = {"env_vars": {"PYTHONPATH": str(ROOT)}}
+    if setup_hook:
+        env["worker_process_setup_hook"] = setup_hook
     local = {} if address else {"object_store_memory": 2**28}  # results are small
     if address and address not in ("auto", "local"):
         _reachable(address)

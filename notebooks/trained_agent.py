@@ -36,7 +36,6 @@ from IPython.display import Image, display
 from matplotlib import animation
 
 from experiments.train import parse
-from vrbfn_jax import config as C
 from vrbfn_jax import extract as E
 from vrbfn_jax import train as T
 from vrbfn_jax.envs.vector import VectorEnv
@@ -64,19 +63,20 @@ def show(fig):
 # %%
 MAX_STEPS = 24 if SMALL else 300
 actor = run.agent.learner.networks.actor
+acting = run.agent.acting  # the agent's jitted steps
 
 
 frames, outputs = [], []
-with VectorEnv(cfg.env, 1, 0, seed=[cfg.seed, 1, 6], env_kwargs=C.env_kwargs(cfg)) as venv:
+with VectorEnv(cfg.env, 1, 0, seed=[cfg.seed, 1, 6], env_kwargs=run.plan.env_kwargs) as venv:
     obs = venv.reset()
     for _ in range(MAX_STEPS):
         out = np.asarray(
-            actor.apply(run.state.actor_params, run.agent.heads_input(run.state, run.fixed, obs))
+            actor.apply(run.state.params.actor, acting.heads_input(run.state, run.fixed, obs))
         )[0]
         frames.append(obs[0])
         outputs.append(out)
         obs, _, term, trunc, _ = venv.step(
-            np.asarray(run.agent.greedy_step(run.state, run.fixed, obs))
+            np.asarray(acting.greedy_step(run.state, run.fixed, obs))
         )
         if term[0] or trunc[0]:
             break
@@ -127,7 +127,7 @@ display(Image(filename=str(gif)))
 if cfg.method == "vrbfn":
     rbf, masks = run.fixed["rbf"], run.fixed["masks"]
     h, w = frames.shape[1:3]
-    kernel = np.asarray(run.state.actor_params["params"]["Dense_0"]["kernel"])  # [N*C, hidden]
+    kernel = np.asarray(run.state.params.actor["params"]["Dense_0"]["kernel"])  # [N*C, hidden]
     n = rbf.num_fields
     weight_norm = np.linalg.norm(kernel.reshape(n, -1), axis=1)
     t = len(frames) // 2
@@ -135,7 +135,7 @@ if cfg.method == "vrbfn":
     chosen = int(np.argmax(outputs[t])) if discrete else 0
 
     def logit(f):
-        return actor.apply(run.state.actor_params, f[None])[0, chosen]
+        return actor.apply(run.state.params.actor, f[None])[0, chosen]
 
     saliency = np.abs(np.asarray(jax.grad(logit)(feats) * feats)).reshape(n, -1).sum(axis=1)
     fig, axes = plt.subplots(1, 4, figsize=(13, 3.4))

@@ -1,10 +1,23 @@
-"""Shared test helpers."""
+"""Shared test helpers and fixtures: every helper that more than one test module uses lives here."""
 
 import contextlib
+import json
 import logging
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import jax
 import pytest
+
+from vrbfn_jax import agent as A
+from vrbfn_jax import config as C
+from vrbfn_jax import rundir
+from vrbfn_jax.record import begin
+
+ROOT = Path(__file__).resolve().parent.parent
 
 
 @contextlib.contextmanager
@@ -28,13 +41,21 @@ def compile_log():
         logger.removeHandler(handler)
 
 
+@pytest.fixture(autouse=True, scope="session")
+def _fault_hook():
+    """The host loop's fault injection (``tests/faults.py``), acting where VRBFN_FAULT is set."""
+    from tests import faults
+
+    faults.install()
+
+
 @pytest.fixture(scope="session")
 def resnet_weights(tmp_path_factory):
     """A randomly initialised torchvision resnet18 (batch-norm statistics made non-trivial),
     saved as a .pth and converted by the project's converter."""
     import torch
 
-    from experiments import convert_resnet
+    from experiments.tools import convert_resnet
     from tests.torch_cpu import import_torchvision
 
     tv = import_torchvision()
@@ -51,3 +72,89 @@ def resnet_weights(tmp_path_factory):
     torch.save(net.state_dict(), d / "resnet18.pth")
     assert convert_resnet.main([str(d / "resnet18.pth"), str(d / "resnet18.safetensors")]) == 0
     return net.eval(), d / "resnet18.safetensors"
+
+
+# 2 envs x 32 steps = 64 per update; 6 updates; checkpoints every 2.
+SMALL = [
+    "--env",
+    "hgs",
+    "--steps",
+    "384",
+    "--num-envs",
+    "2",
+    "--num-workers",
+    "0",
+    "--rollout-steps",
+    "32",
+    "--checkpoint-every",
+    "2",
+    "--eval-episodes",
+    "3",
+]
+
+
+def quiet(msg):
+    """A log that says nothing."""
+
+
+def run_cli(args, tmp, env_extra=None, new_session=False):
+    """Runs the CLI. Output goes through files: simulators that outlive a killed parent for a
+    moment would hold a pipe open. ``new_session`` gives it a process group of its own, as a
+    terminal's foreground job has."""
+    env = {**os.environ, **(env_extra or {})}
+    tmp = Path(tmp)
+    tmp.mkdir(parents=True, exist_ok=True)
+    with (tmp / "stdout.txt").open("w+") as out, (tmp / "stderr.txt").open("w+") as err:
+        proc = subprocess.run(
+            [sys.executable, "-m", "tests.faults" if "VRBFN_FAULT" in env else "experiments.train"]
+            + list(args),
+            stdout=out,
+            stderr=err,
+            cwd=ROOT,
+            env=env,
+            timeout=300,
+            start_new_session=new_session,
+        )
+        out.seek(0)
+        err.seek(0)
+        return subprocess.CompletedProcess(proc.args, proc.returncode, out.read(), err.read())
+
+
+def restore_last(path: Path, cfg: C.TrainConfig):
+    """A freshly built agent, and the tree and counters of the run's last checkpoint."""
+    agent = A.build(C.resolve(cfg))
+    ck = rundir.Checkpoints(path)
+    tree, meta = ck.restore(
+        ck.latest(), {"state": agent.state, "fixed": agent.fixed, "key": agent.key}
+    )
+    ck.close()
+    return agent, tree, meta
+
+
+def final_params(path: Path, cfg: C.TrainConfig):
+    """The train state and counters of a run's last checkpoint."""
+    _, tree, meta = restore_last(path, cfg)
+    return tree["state"], meta
+
+
+def numbers(rows):
+    """metrics.csv without the columns that time the machine."""
+    return [{k: v for k, v in r.items() if k not in rundir.TIMING_FIELDS} for r in rows]
+
+
+def fixture_run(root: Path, env, method, seed, episodes: list[float], sample=None, **cfg_kw):
+    cfg = C.validate(C.TrainConfig(env=env, method=method, seed=seed, runs=str(root), **cfg_kw))
+    path = rundir.run_path(cfg)
+    rundir.write_config(path, cfg, begin())
+
+    def ev(values, policy):
+        n = len(values)
+        mean = sum(values) / n
+        std = math.sqrt(sum((v - mean) ** 2 for v in values) / n)
+        stat = {"mean": mean, "std": std}
+        return {"policy": policy, "episodes": n, "native_return": stat, "return": stat}
+
+    (path / "eval.json").write_text(json.dumps(ev(episodes, "greedy")))
+    if sample:
+        (path / "eval_sample.json").write_text(json.dumps(ev(sample, "sample")))
+    return path

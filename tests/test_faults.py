@@ -14,7 +14,7 @@ import pytest
 
 from experiments import sweep as S
 from experiments import train as cli
-from tests.test_train import _final_params, _numbers
+from tests.conftest import final_params, numbers
 from vrbfn_jax import record, rundir
 from vrbfn_jax import train as T
 
@@ -40,14 +40,14 @@ def reference(tmp_path_factory):
     cfg = cli.parse(_args(root))
     assert T.train(cfg, log=lambda m: None, progress=False).status == "finished"
     path = rundir.run_path(cfg)
-    return cfg, _numbers(rundir.read_metrics(path)), _final_params(path, cfg)[0]
+    return cfg, numbers(rundir.read_metrics(path)), final_params(path, cfg)[0]
 
 
 def _same_as(reference, root: Path) -> None:
     cfg, rows, state = reference
     path = rundir.run_path(cli.parse(_args(root)))
-    assert _numbers(rundir.read_metrics(path)) == rows
-    chex.assert_trees_all_equal(_final_params(path, cfg)[0], state)
+    assert numbers(rundir.read_metrics(path)) == rows
+    chex.assert_trees_all_equal(final_params(path, cfg)[0], state)
 
 
 def test_a_missing_or_unwritable_root_is_one_line(tmp_path, capsys):

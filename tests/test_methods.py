@@ -13,8 +13,9 @@ import numpy as np
 import pytest
 
 from experiments import train as cli
-from tests.test_train import SMALL, _final_params, _numbers, _quiet, _restore_last, _run_cli
-from vrbfn_jax import cnn, methods, ppo, pretrain, resnet, rundir
+from tests.conftest import SMALL, final_params, numbers, quiet, restore_last, run_cli
+from vrbfn_jax import agent as A
+from vrbfn_jax import cnn, ppo, pretrain, resnet, rundir
 from vrbfn_jax import config as C
 from vrbfn_jax import train as T
 from vrbfn_jax.networks import ActionSpec, param_count
@@ -105,7 +106,7 @@ def test_benchmark_resnet_weights_have_torchvision_names_and_shapes(tmp_path, re
     """bench_methods times resnet on random weights: they must be a real resnet18's layout."""
     from safetensors.numpy import load_file
 
-    from experiments.bench_methods import random_resnet_weights
+    from experiments.bench.methods import random_resnet_weights
 
     ours = load_file(str(random_resnet_weights(tmp_path / "random.safetensors")))
     theirs = load_file(str(resnet_weights[1]))
@@ -130,28 +131,28 @@ def test_resnet_without_weights_exits_2_with_how_to(capsys, monkeypatch):
     assert cli.main(["--method", "resnet"]) == 2
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
-    assert "experiments.convert_resnet" in err and C.RESNET_ENV_VAR in err
+    assert "experiments.tools.convert_resnet" in err and C.RESNET_ENV_VAR in err
 
 
 # -- parameter counts, against the paper's (section 5) ---------------------------------------
 
 
-def _heads_and_trunk(method: methods.Method, fixed, obs_shape=(64, 64, 3)) -> int:
+def _heads_and_trunk(method: A.Method, fixed, obs_shape=(64, 64, 3)) -> int:
     learner = ppo.make_learner(ppo.PPOConfig(), HGS, 10, trunk=method.trunk)
-    spec = methods.input_spec(method, fixed, obs_shape)
+    spec = A.input_spec(method, fixed, obs_shape)
     state = learner.init(jax.random.key(0), spec.shape, spec.dtype)
-    return sum(T.trainable_params(state).values())
+    return sum(A.trainable_params(state).values())
 
 
 def test_trainable_parameter_counts():
     ae = cnn.AutoEncoder()
     ae_params = ae.init(jax.random.key(0), _frames(1))
     cases = {
-        "vrbfn": (methods.vrbfn(C.VRBFNConfig()), 257_413),
-        "cnn": (methods.cnn_trainable("cnn", 1.0, 64), 209_957),
-        "cnn_auto": (methods.cnn_trainable("cnn_auto", 1.0, 64), 271_496),
-        "cnn_rdm": (methods.cnn_rdm(0.1), 148_357),
-        "auto": (methods.auto(lambda: ae_params, 512, 64), 131_973),
+        "vrbfn": (A.vrbfn(C.VRBFNConfig()), 257_413),
+        "cnn": (A.cnn_trainable("cnn", 1.0, 64), 209_957),
+        "cnn_auto": (A.cnn_trainable("cnn_auto", 1.0, 64), 271_496),
+        "cnn_rdm": (A.cnn_rdm(0.1), 148_357),
+        "auto": (A.auto(lambda: ae_params, 512, 64), 131_973),
     }
     for name, (method, want) in cases.items():
         fixed = method.init(jax.random.key(0), (64, 64, 3))
@@ -160,11 +161,11 @@ def test_trainable_parameter_counts():
     fake = jax.ShapeDtypeStruct((512,), jnp.float32)
     learner = ppo.make_learner(ppo.PPOConfig(), HGS, 10)
     st = learner.init(jax.random.key(0), fake.shape)
-    assert param_count(st.actor_params) + param_count(st.critic_params) == 131_973
+    assert param_count(st.params.actor) + param_count(st.params.critic) == 131_973
 
 
 def test_cnn_rdm_weights_are_normal_with_the_paper_std():
-    fixed = methods.cnn_rdm(0.1).init(jax.random.key(0), (64, 64, 3))
+    fixed = A.cnn_rdm(0.1).init(jax.random.key(0), (64, 64, 3))
     w = np.concatenate([np.ravel(x) for x in jax.tree.leaves(fixed) if np.ndim(x) == 4])
     assert abs(w.std() - 0.1) < 0.005 and abs(w.mean()) < 0.005
 
@@ -190,15 +191,15 @@ def _batch(obs, t=4, b=16, seed=0):
 def test_trainable_encoder_changes_and_decoder_gets_gradient():
     frames = _frames(64)
     for name in ("cnn", "cnn_auto"):
-        m = methods.cnn_trainable(name, 1.0, 64)
+        m = A.cnn_trainable(name, 1.0, 64)
         learner = ppo.make_learner(ppo.PPOConfig(), HGS, 10, trunk=m.trunk, aux_coef=1.0)
         state = learner.init(jax.random.key(0), (64, 64, 3), jnp.uint8)
         new, metrics = learner.update(state, _batch(frames), jax.random.key(1))
-        before, after = jax.tree.leaves(state.trunk_params), jax.tree.leaves(new.trunk_params)
+        before, after = jax.tree.leaves(state.params.trunk), jax.tree.leaves(new.params.trunk)
         assert all(not np.array_equal(a, b) for a, b in zip(before, after, strict=True)), name
         assert np.isfinite(metrics["recon_loss"]) == (name == "cnn_auto")
     # cnn_auto: the decoder's params move, so the reconstruction loss reaches them.
-    dec = lambda s: s.trunk_params["params"]["decoder"]
+    dec = lambda s: s.params.trunk["params"]["decoder"]
     assert not any(
         np.array_equal(a, b)
         for a, b in zip(jax.tree.leaves(dec(state)), jax.tree.leaves(dec(new)), strict=True)
@@ -232,7 +233,7 @@ def _cfg(tmp_path, method, *extra):
 @pytest.mark.parametrize("method", ["cnn", "cnn_auto", "cnn_rdm", "auto"])
 def test_each_method_trains_and_evaluates(tmp_path, method):
     extra = TINY_AUTO if method == "auto" else []
-    out = T.train(_cfg(tmp_path, method, *extra), log=_quiet, progress=False)
+    out = T.train(_cfg(tmp_path, method, *extra), log=quiet, progress=False)
     assert out.status == "finished"
     p = out.path
     assert p == (tmp_path / "runs" / "hgs" / method / "seed0").resolve()
@@ -250,30 +251,30 @@ def test_each_method_trains_and_evaluates(tmp_path, method):
 
 def test_frozen_extractor_is_bit_identical_after_training(tmp_path):
     cfg = _cfg(tmp_path, "cnn_rdm")
-    T.train(dataclasses.replace(cfg, eval_episodes=0), log=_quiet, progress=False)
-    agent, tree, _ = _restore_last(rundir.run_path(cfg), cfg)
+    T.train(dataclasses.replace(cfg, eval_episodes=0), log=quiet, progress=False)
+    agent, tree, _ = restore_last(rundir.run_path(cfg), cfg)
     chex.assert_trees_all_equal(tree["fixed"], agent.fixed)
     assert not np.array_equal(
-        tree["state"].actor_params["params"]["Dense_0"]["kernel"],
-        agent.state.actor_params["params"]["Dense_0"]["kernel"],
+        tree["state"].params.actor["params"]["Dense_0"]["kernel"],
+        agent.state.params.actor["params"]["Dense_0"]["kernel"],
     )
 
 
 def test_resnet_method_runs_with_weights(tmp_path, resnet_weights):
     _, weights = resnet_weights
     cfg = _cfg(tmp_path, "resnet", "--resnet.weights", str(weights), "--eval-episodes", "2")
-    out = T.train(cfg, log=_quiet, progress=False)
+    out = T.train(cfg, log=quiet, progress=False)
     assert out.status == "finished" and out.eval["episodes"] == 2
     assert rundir.read_config(out.path)["resnet"]["weights"] == str(weights.resolve())
 
 
 def test_random_method_writes_config_and_eval_only(tmp_path):
-    out = T.train(_cfg(tmp_path, "random", "--eval-episodes", "4"), log=_quiet, progress=False)
+    out = T.train(_cfg(tmp_path, "random", "--eval-episodes", "4"), log=quiet, progress=False)
     p = out.path
     assert sorted(x.name for x in p.iterdir()) == ["config.json", "eval.json"]
     ev = json.loads((p / "eval.json").read_text())
     assert ev["episodes"] == 4 and ev["policy"] == "uniform"
-    again = T.train(_cfg(tmp_path, "random", "--eval-episodes", "4"), log=_quiet, progress=False)
+    again = T.train(_cfg(tmp_path, "random", "--eval-episodes", "4"), log=quiet, progress=False)
     assert again.status == "already_done"
 
 
@@ -281,20 +282,18 @@ def test_random_method_writes_config_and_eval_only(tmp_path):
 def test_sigkill_then_resume_is_bit_identical_per_method(tmp_path, method):
     args = [*SMALL, "--eval-episodes", "0", "--num-workers", "1", "--method", method]
     runs_a, runs_b = str(tmp_path / "a"), str(tmp_path / "b")
-    assert _run_cli([*args, "--runs", runs_a], tmp_path).returncode == 0
-    killed = _run_cli([*args, "--runs", runs_b], tmp_path, {"VRBFN_FAULT": "kill@3"})
+    assert run_cli([*args, "--runs", runs_a], tmp_path).returncode == 0
+    killed = run_cli([*args, "--runs", runs_b], tmp_path, {"VRBFN_FAULT": "kill@3"})
     assert killed.returncode == -9
-    resumed = _run_cli([*args, "--runs", runs_b], tmp_path)
+    resumed = run_cli([*args, "--runs", runs_b], tmp_path)
     assert resumed.returncode == 0, resumed.stderr
     assert "resuming from the checkpoint at update 2" in resumed.stdout
     cfg = cli.parse([*args, "--runs", runs_a])
     path = lambda r: Path(r).resolve() / "hgs" / method / "seed0"
-    (state_a, meta_a), (state_b, meta_b) = (_final_params(path(r), cfg) for r in (runs_a, runs_b))
+    (state_a, meta_a), (state_b, meta_b) = (final_params(path(r), cfg) for r in (runs_a, runs_b))
     chex.assert_trees_all_equal(state_a, state_b)
     assert meta_a == meta_b
-    assert _numbers(rundir.read_metrics(path(runs_a))) == _numbers(
-        rundir.read_metrics(path(runs_b))
-    )
+    assert numbers(rundir.read_metrics(path(runs_a))) == numbers(rundir.read_metrics(path(runs_b)))
 
 
 # -- auto's pretraining ----------------------------------------------------------------------
@@ -315,16 +314,16 @@ def test_pretraining_lowers_heldout_loss_and_is_cached(tmp_path):
     assert again == []
     # The frozen features come from the cached params.
     params = pretrain.load(cfg)
-    feats = methods.auto(lambda: params, 512, 64).features(params, _frames(2))
+    feats = A.auto(lambda: params, 512, 64).features(params, _frames(2))
     assert feats.shape == (2, 512)
 
 
 def test_pretraining_cache_with_another_config_is_refused(tmp_path):
     cfg = _cfg(tmp_path, "auto", *TINY_AUTO)
-    pretrain.ensure(cfg, log=_quiet, progress=False)
+    pretrain.ensure(cfg, log=quiet, progress=False)
     other = dataclasses.replace(cfg, auto=dataclasses.replace(cfg.auto, lr=1e-3))
     with pytest.raises(C.ConfigError, match=r"different config.*auto\.lr.*--overwrite"):
-        T.train(other, log=_quiet, progress=False)
+        T.train(other, log=quiet, progress=False)
     assert not rundir.run_path(other).exists()  # nothing was started
     assert (pretrain.cache_path(cfg) / "losses.json").exists()  # nothing was lost
 
@@ -340,7 +339,7 @@ def test_pretraining_resumes_after_an_interrupted_epoch(tmp_path, monkeypatch):
 
     monkeypatch.setattr(rundir.Checkpoints, "save", save_then_die)
     with pytest.raises(KeyboardInterrupt):
-        pretrain.ensure(cfg, log=_quiet, progress=False)
+        pretrain.ensure(cfg, log=quiet, progress=False)
     monkeypatch.setattr(rundir.Checkpoints, "save", real_save)
     logs = []
     pretrain.ensure(cfg, log=logs.append, progress=False)
@@ -348,7 +347,7 @@ def test_pretraining_resumes_after_an_interrupted_epoch(tmp_path, monkeypatch):
     assert not any("gathering" in m for m in logs)  # the frames were kept
 
     fresh = _cfg(tmp_path / "fresh", "auto", *TINY_AUTO)
-    pretrain.ensure(fresh, log=_quiet, progress=False)
+    pretrain.ensure(fresh, log=quiet, progress=False)
     chex.assert_trees_all_equal(pretrain.load(cfg), pretrain.load(fresh))
 
 
@@ -366,7 +365,7 @@ def test_pretraining_stops_at_the_heldout_plateau():
 def test_pretraining_length_reuses_the_cache_shorter_or_longer(tmp_path):
     two = _cfg(tmp_path / "a", "auto", *TINY_AUTO)
     three = dataclasses.replace(two, auto=dataclasses.replace(two.auto, epochs=3))
-    pretrain.ensure(two, log=_quiet, progress=False)
+    pretrain.ensure(two, log=quiet, progress=False)
     p2 = pretrain.load(two)
     logs = []
     pretrain.ensure(three, log=logs.append, progress=False)  # not refused: trains one more
@@ -378,14 +377,14 @@ def test_pretraining_length_reuses_the_cache_shorter_or_longer(tmp_path):
     assert json.loads((pretrain.cache_path(two) / "losses.json").read_text())["used"] == 2
     chex.assert_trees_all_equal(pretrain.load(two), p2)
     straight = dataclasses.replace(three, runs=str(tmp_path / "b"))
-    pretrain.ensure(straight, log=_quiet, progress=False)
+    pretrain.ensure(straight, log=quiet, progress=False)
     chex.assert_trees_all_equal(pretrain.load(three), pretrain.load(straight))
     with pytest.raises(AssertionError):  # the two passes differ: the check can fail
         chex.assert_trees_all_equal(pretrain.load(three), p2)
 
 
 def test_help_lists_the_methods(tmp_path):
-    out = _run_cli(["--help"], tmp_path)
+    out = run_cli(["--help"], tmp_path)
     for m in C.METHODS:
         assert m in out.stdout
     assert "--auto.epochs" in out.stdout and "--resnet.weights" in out.stdout

@@ -36,11 +36,11 @@ def test_notebook_runs(name, tmp_path, monkeypatch):
         import json
 
         from experiments.train import parse
-        from tests.test_train import SMALL, _quiet
+        from tests.conftest import SMALL, quiet
         from vrbfn_jax import train as T
 
         args = [*SMALL, "--runs", str(tmp_path / "runs")]
-        T.train(parse(args), log=_quiet, progress=False)
+        T.train(parse(args), log=quiet, progress=False)
         monkeypatch.setenv("VRBFN_RUN_ARGS", json.dumps(args))
     monkeypatch.setenv("MPLBACKEND", "Agg")
     monkeypatch.chdir(tmp_path)  # vizdoom writes _vizdoom.ini into the working directory

@@ -5,8 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from vrbfn_jax import losses, ppo
 from vrbfn_jax import networks as nets
-from vrbfn_jax import ppo
 from vrbfn_jax.networks import ActionSpec
 
 from . import probes as P
@@ -38,7 +38,7 @@ def test_gae_matches_python_loop_odd_shapes():
     term = rng.random((t, b)) < 0.1
     trunc = (rng.random((t, b)) < 0.1) & ~term
     assert term.any() and trunc.any()
-    adv, ret = ppo.gae(r, v, nv, term, trunc, 0.99, 0.95)
+    adv, ret = losses.gae(r, v, nv, term, trunc, 0.99, 0.95)
     adv_ref, ret_ref = gae_loop(r, v, nv, term, trunc, 0.99, 0.95)
     np.testing.assert_allclose(adv, adv_ref, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(ret, ret_ref, rtol=1e-5, atol=1e-5)
@@ -54,7 +54,7 @@ def test_gae_hand_computed_three_steps():
     nv = np.array([[1.0], [4.0], [9.0]], np.float32)
     term = np.array([[False], [False], [True]])
     trunc = np.array([[False], [True], [False]])
-    adv, ret = ppo.gae(r, v, nv, term, trunc, 0.5, 0.5)
+    adv, ret = losses.gae(r, v, nv, term, trunc, 0.5, 0.5)
     np.testing.assert_allclose(adv[:, 0], [-0.75, 3.0, 0.0])
     np.testing.assert_allclose(ret[:, 0], [1.25, 4.0, 1.0])
 
@@ -62,15 +62,15 @@ def test_gae_hand_computed_three_steps():
 def test_gae_bad_shapes():
     z = np.zeros((4, 3), np.float32)
     with pytest.raises(ValueError, match=r"values\[4, 2\]"):
-        ppo.gae(z, np.zeros((4, 2)), z, z > 0, z > 0, 0.99, 0.95)
+        losses.gae(z, np.zeros((4, 2)), z, z > 0, z > 0, 0.99, 0.95)
     with pytest.raises(ValueError, match=r"\[T, B\]"):
-        ppo.gae(z[0], z[0], z[0], z[0] > 0, z[0] > 0, 0.99, 0.95)
+        losses.gae(z[0], z[0], z[0], z[0] > 0, z[0] > 0, 0.99, 0.95)
 
 
 def test_param_count_matches_paper():
     learner = ppo.make_learner(ppo.PPOConfig(), ActionSpec("discrete", 4), num_updates=10)
     s = learner.init(jax.random.key(0), (1002,))
-    total = nets.param_count(s.actor_params) + nets.param_count(s.critic_params)
+    total = nets.param_count(s.params.actor) + nets.param_count(s.params.critic)
     # Paper: 257k trainable parameters for VRBFN (1002 features, separate 128-unit heads).
     assert 256_000 < total < 258_000
 
@@ -93,7 +93,7 @@ def test_probe_two_steps_discounts():
 
 def test_probe_bandit_prefers_good_arm():
     learner, s, _ = P.train(P.bandit(), FAST, DISCRETE2)
-    logits = learner.networks.actor.apply(s.actor_params, jnp.ones((1, 1)))
+    logits = learner.networks.actor.apply(s.params.actor, jnp.ones((1, 1)))
     assert float(jax.nn.softmax(logits)[0, 1]) > 0.95
     assert int(learner.act_greedy(s, jnp.ones((1, 1)))[0]) == 1
 
@@ -189,8 +189,8 @@ def test_nonfinite_loss_is_flagged_and_params_kept(small_learner):
     bad = bad.replace(rewards=bad.rewards.at[0, 0].set(jnp.nan))
     s2, m = small_learner.update(s, bad, jax.random.key(1))
     assert float(m["nonfinite"]) == 1.0
-    jax.tree.map(np.testing.assert_array_equal, s2.actor_params, s.actor_params)
-    jax.tree.map(np.testing.assert_array_equal, s2.critic_params, s.critic_params)
+    jax.tree.map(np.testing.assert_array_equal, s2.params.actor, s.params.actor)
+    jax.tree.map(np.testing.assert_array_equal, s2.params.critic, s.params.critic)
     _, m_ok = small_learner.update(s, _random_batch(rng), jax.random.key(1))
     assert float(m_ok["nonfinite"]) == 0.0
 
@@ -240,7 +240,7 @@ def test_distributions_against_closed_forms():
 
 
 def test_cartpole_reaches_195():
-    from experiments import cartpole
+    from experiments.tools import cartpole
 
     out = cartpole.run(steps=150_000, seed=0)
     print(

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from experiments import _bench
+from experiments.bench import common as _bench
 from vrbfn_jax import record
 
 CPUINFO = """processor\t: 0

@@ -1,4 +1,4 @@
-"""Intervals for few seeds (``experiments.stats``, on rliable) against what they must be."""
+"""Intervals for few seeds (``experiments.reports.stats``, on rliable) against what they must be."""
 
 import math
 
@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from experiments import stats, tables
-from tests.test_sweep import _fixture_run
+from experiments.reports import stats, tables
+from tests.conftest import fixture_run
 
 
 def test_the_seed_interval_of_two_seeds_is_their_range():
@@ -46,9 +46,9 @@ def test_table1_across_normalises_by_the_papers_numbers(tmp_path):
     for seed, frac in ((0, 1.0), (1, 0.5)):  # the paper's VRBFN, then halfway from random
         for env in tables.ENVS_T1:
             r, v = paper[env]["random"][0], paper[env]["vrbfn"][0]
-            _fixture_run(root, env, "vrbfn", seed, [r + frac * (v - r)])
-            _fixture_run(root, env, "random", seed, [r])
-    _fixture_run(root, "hgs", "cnn", 0, [500.0])  # on one task only: left out, and said so
+            fixture_run(root, env, "vrbfn", seed, [r + frac * (v - r)])
+            fixture_run(root, env, "random", seed, [r])
+    fixture_run(root, "hgs", "cnn", 0, [500.0])  # on one task only: left out, and said so
     t = tables.table1_across(tables.find_runs([root]))
     assert t.rows == ("vrbfn", "random")
     v = t.cells["vrbfn"]

@@ -9,12 +9,12 @@ import jax
 import numpy as np
 import pytest
 
-from experiments import study_noise as SN
-from experiments import study_resize as SR
-from experiments import study_sizes as SZ
-from experiments import study_sparsity as SP
+from experiments.studies import noise as SN
+from experiments.studies import resize as SR
+from experiments.studies import sizes as SZ
+from experiments.studies import sparsity as SP
 from experiments.train import parse
-from tests.test_train import SMALL, _quiet
+from tests.conftest import SMALL, quiet
 from vrbfn_jax import record
 from vrbfn_jax import train as T
 
@@ -23,7 +23,7 @@ from vrbfn_jax import train as T
 def trained(tmp_path_factory):
     """A tiny trained and evaluated vrbfn run on hgs, shared by the studies: (args, outcome)."""
     args = [*SMALL, "--runs", str(tmp_path_factory.mktemp("studies") / "runs")]
-    return args, T.train(parse(args), log=_quiet, progress=False)
+    return args, T.train(parse(args), log=quiet, progress=False)
 
 
 def test_inactive_is_the_max_below_tau():
@@ -47,7 +47,7 @@ def test_sparsity_study_on_a_trained_run(trained, capsys):
     assert rec["pruned"][0]["inactive"] == 0
     assert rec["pruned"][0]["eval"] | {"wall_s": 0} == out.eval | {"wall_s": 0}
     made = rec["record"]  # the study's own record: command, code, date, wall time, machine
-    assert made["python"].startswith("python -m experiments.study_sparsity")
+    assert made["python"].startswith("python -m experiments.studies.sparsity")
     assert made["machine"]["cpu"] == record.cpu_model() and made["machine"]["isa"] == (
         record.isa_flags()
     )
@@ -60,8 +60,8 @@ def test_sparsity_study_on_a_trained_run(trained, capsys):
     dead[::3] = True
     pruned = SP.prune(run.state, dead)
     for before, after in (
-        (run.state.actor_params, pruned.actor_params),
-        (run.state.critic_params, pruned.critic_params),
+        (run.state.params.actor, pruned.params.actor),
+        (run.state.params.critic, pruned.params.critic),
     ):
         k0, k1 = before["params"]["Dense_0"]["kernel"], after["params"]["Dense_0"]["kernel"]
         assert np.all(np.asarray(k1)[dead] == 0)
@@ -156,12 +156,13 @@ def _ev(mean, std, n=2):
 
 
 def test_study_tables_from_fixture_run_directories(tmp_path):
-    from experiments import aggregate, tables
-    from tests.test_sweep import _fixture_run
+    from experiments import aggregate
+    from experiments.reports import tables
+    from tests.conftest import fixture_run
 
     root = tmp_path / "results"
-    a = _fixture_run(root, "dtc", "vrbfn", 0, [10.0, 20.0])
-    b = _fixture_run(root, "dtc", "vrbfn", 1, [30.0, 30.0])
+    a = fixture_run(root, "dtc", "vrbfn", 0, [10.0, 20.0])
+    b = fixture_run(root, "dtc", "vrbfn", 1, [30.0, 30.0])
     for path, (m320, m160) in ((a, (5.0, 15.0)), (b, (7.0, 30.0))):
         resize = {
             "evals": {"320x240": _ev(m320, 1.0), "160x120": _ev(m160, 1.0)},
@@ -211,7 +212,7 @@ def test_every_study_runs_on_a_resnet_run(tmp_path, resnet_weights):
     _, weights = resnet_weights
     args = [*SMALL, "--runs", str(tmp_path / "runs"), "--method", "resnet"]
     args += ["--resnet.weights", str(weights), "--steps", "128", "--eval-episodes", "1"]
-    out = T.train(parse(args), log=_quiet, progress=False)
+    out = T.train(parse(args), log=quiet, progress=False)
     same = lambda ev: ev | {"wall_s": 0} == out.eval | {"wall_s": 0}
     assert SP.main([*args, "--", "--frames", "8", "--taus", "0", "0.3"]) == 0
     rec = json.loads((out.path / "study_sparsity.json").read_text())

@@ -7,6 +7,7 @@ worker processes, Ray's retries and the Ctrl-C path are the real ones.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -24,8 +25,10 @@ from pathlib import Path
 
 import pytest
 
-from experiments import aggregate, tables
+from experiments import aggregate
 from experiments import sweep as S
+from experiments.reports import tables
+from tests.conftest import fixture_run
 from vrbfn_jax import config as C
 from vrbfn_jax import record, rundir
 from vrbfn_jax.record import begin
@@ -106,6 +109,8 @@ def test_a_sweep_runs_reports_a_bad_cell_and_skips_what_is_done(tmp_path, fresh_
 def test_a_cell_whose_worker_dies_is_retried_from_its_checkpoint(tmp_path, monkeypatch, fresh_ray):
     # SIGKILL of the worker after update 2, just after its checkpoint; the retry resumes there.
     monkeypatch.setenv("VRBFN_FAULT", "kill@2")
+    hooked = functools.partial(S.start_ray, setup_hook="tests.faults.install")
+    monkeypatch.setattr(S, "start_ray", hooked)
     (r,) = S.sweep(_sweep(tmp_path, [0], sampled=False), TINY, log=lambda m: None)
     assert r.status == "finished", r
     assert r.attempts == 2
@@ -197,35 +202,17 @@ def test_bad_arguments_exit_2_with_one_line_before_anything_starts(
 # -- aggregation -------------------------------------------------------------------------------
 
 
-def _fixture_run(root: Path, env, method, seed, episodes: list[float], sample=None, **cfg_kw):
-    cfg = C.validate(C.TrainConfig(env=env, method=method, seed=seed, runs=str(root), **cfg_kw))
-    path = rundir.run_path(cfg)
-    rundir.write_config(path, cfg, begin())
-
-    def ev(values, policy):
-        n = len(values)
-        mean = sum(values) / n
-        std = math.sqrt(sum((v - mean) ** 2 for v in values) / n)
-        stat = {"mean": mean, "std": std}
-        return {"policy": policy, "episodes": n, "native_return": stat, "return": stat}
-
-    (path / "eval.json").write_text(json.dumps(ev(episodes, "greedy")))
-    if sample:
-        (path / "eval_sample.json").write_text(json.dumps(ev(sample, "sample")))
-    return path
-
-
 def test_aggregate_pools_the_seeds_as_computed_by_hand(tmp_path):
     root = tmp_path / "results"
-    _fixture_run(root, "hgs", "vrbfn", 0, [1.0, 3.0], sample=[10.0, 10.0])
-    _fixture_run(root, "hgs", "vrbfn", 1, [5.0, 7.0])
-    _fixture_run(root, "dtc", "vrbfn", 0, [2.0, 4.0, 6.0])
-    _fixture_run(root, "hgs", "cnn", 0, [9.0], steps=5000)  # another budget: not pooled
-    abl = _fixture_run(root, "mwh", "vrbfn", 0, [1.0])  # moved under ablations/: not a cell
+    fixture_run(root, "hgs", "vrbfn", 0, [1.0, 3.0], sample=[10.0, 10.0])
+    fixture_run(root, "hgs", "vrbfn", 1, [5.0, 7.0])
+    fixture_run(root, "dtc", "vrbfn", 0, [2.0, 4.0, 6.0])
+    fixture_run(root, "hgs", "cnn", 0, [9.0], steps=5000)  # another budget: not pooled
+    abl = fixture_run(root, "mwh", "vrbfn", 0, [1.0])  # moved under ablations/: not a cell
     (root / "mwh/vrbfn/ablations").mkdir()
     abl.rename(root / "mwh/vrbfn/ablations/seed0")
     # The same cell under a second root: the first root wins.
-    _fixture_run(tmp_path / "runs", "hgs", "vrbfn", 0, [100.0, 100.0])
+    fixture_run(tmp_path / "runs", "hgs", "vrbfn", 0, [100.0, 100.0])
 
     runs = tables.find_runs([root, tmp_path / "runs"])
     assert [(r.env, r.method, r.seed) for r in runs] == [
@@ -271,9 +258,9 @@ def test_a_labelled_variant_lives_apart_and_has_its_own_row(tmp_path, capsys):
     assert rundir.run_path(cfg) == (root / "hgs" / "cnn-ppo_frozen" / "seed0").resolve()
     assert cli.main([*args[:-1], "frozen/../x", "--steps", "64"]) == 2
     assert "--label 'frozen/../x': use letters, digits" in capsys.readouterr().err
-    _fixture_run(root, "hgs", "cnn", 0, [10.0])
-    _fixture_run(root, "hgs", "cnn", 0, [30.0], label="ppo_frozen")
-    _fixture_run(root, "hgs", "cnn", 1, [50.0], label="ppo_frozen")
+    fixture_run(root, "hgs", "cnn", 0, [10.0])
+    fixture_run(root, "hgs", "cnn", 0, [30.0], label="ppo_frozen")
+    fixture_run(root, "hgs", "cnn", 1, [50.0], label="ppo_frozen")
     runs = tables.find_runs([root])
     assert [(r.row, r.seed) for r in runs] == [
         ("cnn", 0),

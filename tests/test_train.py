@@ -3,8 +3,6 @@
 import dataclasses
 import json
 import os
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -14,28 +12,11 @@ import numpy as np
 import pytest
 
 from experiments import train as cli
+from tests.conftest import SMALL, final_params, numbers, quiet, run_cli
+from vrbfn_jax import agent as A
 from vrbfn_jax import config as C
 from vrbfn_jax import ppo, rundir
 from vrbfn_jax import train as T
-
-ROOT = Path(__file__).resolve().parent.parent
-# 2 envs x 32 steps = 64 per update; 6 updates; checkpoints every 2.
-SMALL = [
-    "--env",
-    "hgs",
-    "--steps",
-    "384",
-    "--num-envs",
-    "2",
-    "--num-workers",
-    "0",
-    "--rollout-steps",
-    "32",
-    "--checkpoint-every",
-    "2",
-    "--eval-episodes",
-    "3",
-]
 
 
 def _cfg(tmp_path, **kw) -> C.TrainConfig:
@@ -43,59 +24,9 @@ def _cfg(tmp_path, **kw) -> C.TrainConfig:
     return dataclasses.replace(cfg, **kw)
 
 
-def _quiet(msg):
-    pass
-
-
-def _run_cli(args, tmp, env_extra=None, new_session=False):
-    """Runs the CLI. Output goes through files: simulators that outlive a killed parent for a
-    moment would hold a pipe open. ``new_session`` gives it a process group of its own, as a
-    terminal's foreground job has."""
-    env = {**os.environ, **(env_extra or {})}
-    tmp = Path(tmp)
-    tmp.mkdir(parents=True, exist_ok=True)
-    with (tmp / "stdout.txt").open("w+") as out, (tmp / "stderr.txt").open("w+") as err:
-        proc = subprocess.run(
-            [sys.executable, "-m", "experiments.train", *args],
-            stdout=out,
-            stderr=err,
-            cwd=ROOT,
-            env=env,
-            timeout=300,
-            start_new_session=new_session,
-        )
-        out.seek(0)
-        err.seek(0)
-        return subprocess.CompletedProcess(proc.args, proc.returncode, out.read(), err.read())
-
-
-def _restore_last(path: Path, cfg: C.TrainConfig):
-    """A freshly built agent, and the tree and counters of the run's last checkpoint."""
-    probe = T.VectorEnv(cfg.env, 1, 0, env_kwargs=C.env_kwargs(cfg))
-    agent = T.build_agent(cfg, probe.single_observation_space.shape, probe.single_action_space)
-    probe.close()
-    ck = rundir.Checkpoints(path)
-    tree, meta = ck.restore(
-        ck.latest(), {"state": agent.state, "fixed": agent.fixed, "key": agent.key}
-    )
-    ck.close()
-    return agent, tree, meta
-
-
-def _final_params(path: Path, cfg: C.TrainConfig):
-    """The train state and counters of a run's last checkpoint."""
-    _, tree, meta = _restore_last(path, cfg)
-    return tree["state"], meta
-
-
-def _numbers(rows):
-    """metrics.csv without the columns that time the machine."""
-    return [{k: v for k, v in r.items() if k not in rundir.TIMING_FIELDS} for r in rows]
-
-
 def test_smoke_run_writes_every_artefact(tmp_path):
     cfg = _cfg(tmp_path)
-    out = T.train(cfg, log=_quiet, progress=False)
+    out = T.train(cfg, log=quiet, progress=False)
     assert out.status == "finished"
     p = out.path
     assert p == (tmp_path / "runs" / "hgs" / "vrbfn" / "seed0").resolve()
@@ -143,22 +74,22 @@ def test_smoke_run_writes_every_artefact(tmp_path):
 
 
 def test_same_seed_same_result(tmp_path):
-    a = T.train(_cfg(tmp_path / "a", eval_episodes=0), log=_quiet, progress=False)
-    b = T.train(_cfg(tmp_path / "b", eval_episodes=0), log=_quiet, progress=False)
-    assert _numbers(rundir.read_metrics(a.path)) == _numbers(rundir.read_metrics(b.path))
+    a = T.train(_cfg(tmp_path / "a", eval_episodes=0), log=quiet, progress=False)
+    b = T.train(_cfg(tmp_path / "b", eval_episodes=0), log=quiet, progress=False)
+    assert numbers(rundir.read_metrics(a.path)) == numbers(rundir.read_metrics(b.path))
 
 
 def test_config_mismatch_refused_unless_overwrite(tmp_path):
     cfg = _cfg(tmp_path, eval_episodes=0)
-    T.train(cfg, log=_quiet, progress=False)
+    T.train(cfg, log=quiet, progress=False)
     other = dataclasses.replace(cfg, rollout_steps=64, ppo=dataclasses.replace(cfg.ppo, lr=1e-3))
     with pytest.raises(
         C.ConfigError,
         match=r"different config.*ppo\.lr: 0\.0003 -> 0\.001.*"
         r"rollout_steps: 32 -> 64.*--overwrite",
     ):
-        T.train(other, log=_quiet, progress=False)
-    out = T.train(dataclasses.replace(other, overwrite=True), log=_quiet, progress=False)
+        T.train(other, log=quiet, progress=False)
+    out = T.train(dataclasses.replace(other, overwrite=True), log=quiet, progress=False)
     assert out.status == "finished"
     assert rundir.read_config(out.path)["rollout_steps"] == 64
 
@@ -192,21 +123,21 @@ def test_a_tiled_run_learns_as_the_dense_one_and_resumes_bit_identically(tmp_pat
     """The tiles are part of the checkpointed extractor: an interrupted tiled run resumes to
     the uninterrupted one's final state. The floats differ from the dense run's, by rounding."""
     tiled = C.VRBFNConfig(tile=8)
-    dense = T.train(_cfg(tmp_path / "d", eval_episodes=0), log=_quiet, progress=False)
-    plain = T.train(_cfg(tmp_path / "a", eval_episodes=0, vrbfn=tiled), log=_quiet, progress=False)
+    dense = T.train(_cfg(tmp_path / "d", eval_episodes=0), log=quiet, progress=False)
+    plain = T.train(_cfg(tmp_path / "a", eval_episodes=0, vrbfn=tiled), log=quiet, progress=False)
     cfg = _cfg(tmp_path / "b", eval_episodes=0, vrbfn=tiled)
     monkeypatch.setenv("VRBFN_FAULT", "sigint@4")  # at a checkpoint: no extra env reset
-    assert T.train(cfg, log=_quiet, progress=False).status == "interrupted"
+    assert T.train(cfg, log=quiet, progress=False).status == "interrupted"
     monkeypatch.delenv("VRBFN_FAULT")
-    assert T.train(cfg, log=_quiet, progress=False).status == "finished"
-    final = _final_params(plain.path, cfg)[0]
-    chex.assert_trees_all_equal(final, _final_params(rundir.run_path(cfg), cfg)[0])
-    assert _numbers(rundir.read_metrics(plain.path)) == _numbers(
+    assert T.train(cfg, log=quiet, progress=False).status == "finished"
+    final = final_params(plain.path, cfg)[0]
+    chex.assert_trees_all_equal(final, final_params(rundir.run_path(cfg), cfg)[0])
+    assert numbers(rundir.read_metrics(plain.path)) == numbers(
         rundir.read_metrics(rundir.run_path(cfg))
     )
-    base = _final_params(dense.path, _cfg(tmp_path / "d", eval_episodes=0))[0]
-    w_tiled = np.asarray(final.actor_params["params"]["Dense_0"]["kernel"])
-    w_dense = np.asarray(base.actor_params["params"]["Dense_0"]["kernel"])
+    base = final_params(dense.path, _cfg(tmp_path / "d", eval_episodes=0))[0]
+    w_tiled = np.asarray(final.params.actor["params"]["Dense_0"]["kernel"])
+    w_dense = np.asarray(base.params.actor["params"]["Dense_0"]["kernel"])
     assert not np.array_equal(w_tiled, w_dense)
     np.testing.assert_allclose(w_tiled, w_dense, atol=1e-3)
 
@@ -231,32 +162,32 @@ def test_sigkill_then_resume_is_bit_identical(tmp_path):
     # its simulators down.
     args = [*SMALL, "--eval-episodes", "0", "--num-workers", "1"]
     runs_a, runs_b = str(tmp_path / "a"), str(tmp_path / "b")
-    plain = _run_cli([*args, "--runs", runs_a], tmp_path)
+    plain = run_cli([*args, "--runs", runs_a], tmp_path)
     assert plain.returncode == 0, plain.stderr
     # Killed after update 3, i.e. after the checkpoint at 2 and one more metrics row.
-    killed = _run_cli([*args, "--runs", runs_b], tmp_path, {"VRBFN_FAULT": "kill@3"})
+    killed = run_cli([*args, "--runs", runs_b], tmp_path, {"VRBFN_FAULT": "kill@3"})
     assert killed.returncode == -9
     path_b = Path(runs_b).resolve() / "hgs" / "vrbfn" / "seed0"
     assert len(rundir.read_metrics(path_b)) == 3
-    resumed = _run_cli([*args, "--runs", runs_b], tmp_path)
+    resumed = run_cli([*args, "--runs", runs_b], tmp_path)
     assert resumed.returncode == 0, resumed.stderr
     assert "resuming from the checkpoint at update 2" in resumed.stdout
     path_a = Path(runs_a).resolve() / "hgs" / "vrbfn" / "seed0"
     cfg = _cfg(tmp_path)
-    state_a, meta_a = _final_params(path_a, cfg)
-    state_b, meta_b = _final_params(path_b, cfg)
+    state_a, meta_a = final_params(path_a, cfg)
+    state_b, meta_b = final_params(path_b, cfg)
     jax.tree.map(np.testing.assert_array_equal, state_a, state_b)
     assert meta_a == meta_b
-    assert _numbers(rundir.read_metrics(path_a)) == _numbers(rundir.read_metrics(path_b))
+    assert numbers(rundir.read_metrics(path_a)) == numbers(rundir.read_metrics(path_b))
 
 
 def test_sigint_saves_and_says_how_to_resume(tmp_path):
     args = [*SMALL, "--eval-episodes", "0", "--runs", str(tmp_path / "runs")]
-    out = _run_cli(args, tmp_path, {"VRBFN_FAULT": "sigint@3"})
+    out = run_cli(args, tmp_path, {"VRBFN_FAULT": "sigint@3"})
     assert out.returncode == 130, out.stderr
     assert "checkpoint saved at update 3" in out.stdout and "again to resume" in out.stdout
     assert "Traceback" not in out.stderr
-    done = _run_cli(args, tmp_path)
+    done = run_cli(args, tmp_path)
     assert done.returncode == 0 and "resuming from the checkpoint at update 3" in done.stdout
 
 
@@ -266,7 +197,7 @@ def test_ctrl_c_at_the_terminal_spares_the_simulators(tmp_path, actors):
     (they are the trainer's children when envs step in-process): only the trainer acts on it.
     Actor processes, in a session of their own, do not see it."""
     args = [*SMALL, "--eval-episodes", "0", "--runs", str(tmp_path / "runs"), "--actors", actors]
-    out = _run_cli(args, tmp_path, {"VRBFN_FAULT": "groupint@3"}, new_session=True)
+    out = run_cli(args, tmp_path, {"VRBFN_FAULT": "groupint@3"}, new_session=True)
     assert out.returncode == 130, out.stderr
     assert "checkpoint saved at update 3" in out.stdout
     assert "simulator died" not in out.stderr and "Traceback" not in out.stderr
@@ -301,7 +232,7 @@ def test_nonfinite_loss_stops_and_keeps_last_checkpoint(tmp_path, monkeypatch):
 def test_simulator_killed_mid_run_is_restarted_and_logged(tmp_path, monkeypatch):
     monkeypatch.setenv("VRBFN_FAULT", "simkill@2")
     with pytest.warns(UserWarning, match="simulator died"):
-        out = T.train(_cfg(tmp_path, eval_episodes=0), log=_quiet, progress=False)
+        out = T.train(_cfg(tmp_path, eval_episodes=0), log=quiet, progress=False)
     assert out.status == "finished"
     rows = rundir.read_metrics(out.path)
     assert [int(r["restarts"]) for r in rows] == [0, 0, 1, 1, 1, 1]
@@ -333,7 +264,7 @@ def test_bad_arguments_exit_2_with_one_line(args, match, capsys):
 
 
 def test_help_documents_fields(tmp_path):
-    out = _run_cli(["--help"], tmp_path)
+    out = run_cli(["--help"], tmp_path)
     assert out.returncode == 0
     for flag in ("--env", "--seed", "--steps", "--eval-episodes", "--ppo.lr", "--vrbfn.num-fields"):
         assert flag in out.stdout
@@ -362,10 +293,10 @@ def _corrupt(ckpt_dir: Path, update: int) -> None:
 def test_a_corrupt_checkpoint_is_skipped_for_the_newest_good_one(tmp_path, monkeypatch, capsys):
     """The newest checkpoint unreadable: a warning names it, the run resumes from the one
     before and ends bit-identical to an uninterrupted run; none readable: one line, exit 1."""
-    plain = T.train(_cfg(tmp_path / "a", eval_episodes=0), log=_quiet, progress=False)
+    plain = T.train(_cfg(tmp_path / "a", eval_episodes=0), log=quiet, progress=False)
     cfg = _cfg(tmp_path / "b", eval_episodes=0)
     monkeypatch.setenv("VRBFN_FAULT", "sigint@5")
-    assert T.train(cfg, log=_quiet, progress=False).status == "interrupted"
+    assert T.train(cfg, log=quiet, progress=False).status == "interrupted"
     monkeypatch.delenv("VRBFN_FAULT")
     path = rundir.run_path(cfg)
     _corrupt(path / "checkpoints", 5)
@@ -374,12 +305,12 @@ def test_a_corrupt_checkpoint_is_skipped_for_the_newest_good_one(tmp_path, monke
     warning = next(m for m in logged if m.startswith("warning"))
     assert "checkpoint at update 5" in warning and "trying an older one" in warning
     assert any(m.startswith("resuming from the checkpoint at update 4") for m in logged)
-    chex.assert_trees_all_equal(_final_params(plain.path, cfg)[0], _final_params(path, cfg)[0])
+    chex.assert_trees_all_equal(final_params(plain.path, cfg)[0], final_params(path, cfg)[0])
 
     # Every checkpoint of an unfinished run unreadable.
     args = [*SMALL, "--eval-episodes", "0", "--runs", str(tmp_path / "c")]
     monkeypatch.setenv("VRBFN_FAULT", "sigint@3")
-    assert T.train(cli.parse(args), log=_quiet, progress=False).status == "interrupted"
+    assert T.train(cli.parse(args), log=quiet, progress=False).status == "interrupted"
     monkeypatch.delenv("VRBFN_FAULT")
     for update in (2, 3):
         _corrupt(rundir.run_path(cli.parse(args)) / "checkpoints", update)
@@ -412,7 +343,7 @@ def test_a_killed_trainer_leaves_no_simulator_behind(tmp_path, workers):
     must, in the threaded mode (engines are the trainer's children) and the worker mode."""
     tag = f"{os.getpid()}-{workers}-{time.monotonic_ns()}"
     args = [*SMALL, "--eval-episodes", "0", "--num-workers", workers, "--runs", str(tmp_path)]
-    out = _run_cli(args, tmp_path, {"VRBFN_FAULT": "kill@1", "VRBFN_TEST_TAG": tag})
+    out = run_cli(args, tmp_path, {"VRBFN_FAULT": "kill@1", "VRBFN_TEST_TAG": tag})
     assert out.returncode == -9, out.stderr
     deadline = time.monotonic() + 15
     while (left := _engines(tag)) and time.monotonic() < deadline:
@@ -428,10 +359,10 @@ def test_actors_killed_trainer_resumes_bit_identically_and_leaves_no_simulator(t
     """With actors, as in this process: same seed, same run; a SIGKILLed trainer's actors close
     their engines; the run resumed from its checkpoint equals the uninterrupted one."""
     runs_a, runs_b = str(tmp_path / "a"), str(tmp_path / "b")
-    plain = _run_cli([*ACTORS, "--runs", runs_a], tmp_path)
+    plain = run_cli([*ACTORS, "--runs", runs_a], tmp_path)
     assert plain.returncode == 0, plain.stderr
     tag = f"{os.getpid()}-actors-{time.monotonic_ns()}"
-    killed = _run_cli(
+    killed = run_cli(
         [*ACTORS, "--runs", runs_b], tmp_path, {"VRBFN_FAULT": "kill@3", "VRBFN_TEST_TAG": tag}
     )
     assert killed.returncode == -9
@@ -439,20 +370,20 @@ def test_actors_killed_trainer_resumes_bit_identically_and_leaves_no_simulator(t
     while (left := _engines(tag)) and time.monotonic() < deadline:
         time.sleep(0.2)
     assert not left, f"{len(left)} ViZDoom engines outlived the trainer"
-    resumed = _run_cli([*ACTORS, "--runs", runs_b], tmp_path)
+    resumed = run_cli([*ACTORS, "--runs", runs_b], tmp_path)
     assert resumed.returncode == 0, resumed.stderr
     assert "resuming from the checkpoint at update 2" in resumed.stdout
     cfg = cli.parse([*ACTORS, "--runs", runs_a])
-    state_a, meta_a = _final_params(rundir.run_path(cfg), cfg)
+    state_a, meta_a = final_params(rundir.run_path(cfg), cfg)
     path_b = Path(runs_b).resolve() / "hgs" / "vrbfn" / "seed0"
-    state_b, meta_b = _final_params(path_b, cfg)
+    state_b, meta_b = final_params(path_b, cfg)
     chex.assert_trees_all_equal(state_a, state_b)
     assert meta_a == meta_b
-    rows_a = _numbers(rundir.read_metrics(rundir.run_path(cfg)))
-    assert rows_a == _numbers(rundir.read_metrics(path_b))
+    rows_a = numbers(rundir.read_metrics(rundir.run_path(cfg)))
+    assert rows_a == numbers(rundir.read_metrics(path_b))
     # The same PPO, other floats than acting in this process (the config's docstring says why).
-    here = T.train(_cfg(tmp_path / "here", eval_episodes=0), log=_quiet, progress=False)
-    rows_here = _numbers(rundir.read_metrics(here.path))
+    here = T.train(_cfg(tmp_path / "here", eval_episodes=0), log=quiet, progress=False)
+    rows_here = numbers(rundir.read_metrics(here.path))
     assert [r["env_steps"] for r in rows_a] == [r["env_steps"] for r in rows_here]
     assert rows_a != rows_here
 
@@ -465,7 +396,36 @@ def test_actors_a_dead_actor_or_simulator_is_replaced_and_logged(
 ):
     monkeypatch.setenv("VRBFN_FAULT", f"{fault}@2")
     with pytest.warns(UserWarning, match=match):
-        out = T.train(_cfg(tmp_path, eval_episodes=0, actors=2), log=_quiet, progress=False)
+        out = T.train(_cfg(tmp_path, eval_episodes=0, actors=2), log=quiet, progress=False)
     assert out.status == "finished"
     rows = rundir.read_metrics(out.path)
     assert [int(r["restarts"]) for r in rows] == [0, 0, 1, 1, 1, 1]
+
+
+def test_a_checkpoint_of_the_layout_before_params_restores_into_this_one(tmp_path):
+    # Checkpoints written before the train state held one Params pytree kept the heads' and
+    # the trunk's params in fields of their own, the optimiser's state over a dict of them.
+    cfg = _cfg(tmp_path)
+    agent = A.build(C.resolve(cfg))
+    p = agent.state.params
+    heads = {"actor": p.actor, "critic": p.critic}
+    old_state = {
+        "actor_params": p.actor,
+        "critic_params": p.critic,
+        "opt_state": agent.learner.parts.tx.init(heads),
+        "update_step": agent.state.update_step + 3,
+        "env_steps": agent.state.env_steps + 192,
+        "trunk_params": {},
+    }
+    path = rundir.run_path(cfg)
+    ck = rundir.Checkpoints(path)
+    ck.save(3, {"state": old_state, "fixed": agent.fixed, "key": agent.key}, {"update": 3})
+    like = {"state": agent.state, "fixed": agent.fixed, "key": agent.key}
+    with pytest.raises(Exception):  # noqa: B017 - Orbax's own error for a tree of another shape
+        ck.restore(3, like)
+    tree, meta = ck.restore(3, like, T._upgrade)
+    ck.close()
+    assert meta == {"update": 3}
+    assert int(tree["state"].update_step) == 3 and int(tree["state"].env_steps) == 192
+    chex.assert_trees_all_equal(tree["state"].params, agent.state.params)
+    chex.assert_trees_all_equal(tree["state"].opt_state, agent.state.opt_state)

@@ -11,6 +11,7 @@ import dataclasses
 import os
 import re
 from pathlib import Path
+from typing import NamedTuple
 
 from vrbfn_jax.envs import ENV_IDS, THREADED
 from vrbfn_jax.ppo import PPOConfig
@@ -35,7 +36,7 @@ class VRBFNConfig:
     sigma_z: float = 0.1
     """Intensity width of each colour RBF (paper: 0.1)."""
     tile: int = 0
-    """0: the dense masks (``extract.extract``; every committed run). T > 0: the masks cut into
+    """0: the dense masks (``extract.extract``). T > 0: the masks cut into
     T x T-pixel tiles, each field computed only where its mask has weight
     (``extract.extract_tiled``): the same features to float32 rounding, faster when acting on
     a few frames per core (``--actors``). It must divide obs_size. Floats differ from 0, so a
@@ -89,7 +90,8 @@ class ResNetConfig:
 
     weights: str = ""
     """A torchvision resnet18 ImageNet state dict as .safetensors; empty: the VRBFN_RESNET_WEIGHTS
-    env var. Make it with python -m experiments.convert_resnet resnet18.pth resnet18.safetensors."""
+    env var. Make it with
+    python -m experiments.tools.convert_resnet resnet18.pth resnet18.safetensors."""
 
     def weights_path(self) -> str:
         return self.weights or os.environ.get(RESNET_ENV_VAR, "")
@@ -127,7 +129,7 @@ class TrainConfig:
     computes under the GIL (one worker per core)."""
     actors: int = 0
     """Where the policy acts. 0: in the trainer's process, on all num_envs frames at once, the
-    env threads or workers stepping between (the layout of every committed run). W > 0: in W
+    env threads or workers stepping between. W > 0: in W
     actor processes, each pinned to its share of the CPUs with num_envs/W envs and a JAX of its
     own on the CPU, acting and stepping for a whole rollout while the trainer waits to update
     (Sample Factory's rollout workers; num_workers is then unused). 2 trains hgs x1.25 faster on the
@@ -136,7 +138,7 @@ class TrainConfig:
     pin_cpus: bool = True
     """Share the CPUs out among the env workers, or among the threads that step the ViZDoom
     engines in this process, each pinned with its engines to its CPU: on 2-core machines this
-    saves the cross-CPU wake-ups that cost a third of the simulation time (issue 11). Results do
+    saves the cross-CPU wake-ups that cost a third of the simulation time. Results do
     not depend on it; --no-pin-cpus leaves placement to the scheduler."""
     rollout_steps: int = 128
     """Steps per env between PPO updates (T); a batch is num_envs x rollout_steps."""
@@ -210,7 +212,7 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         raise ConfigError(f"EVAL_EPISODES must be >= 0, got {cfg.eval_episodes}")
     if cfg.actors < 0 or (cfg.actors and cfg.num_envs % cfg.actors):
         raise ConfigError(f"actors={cfg.actors} must be 0 or divide num_envs={cfg.num_envs}")
-    workers = num_workers(cfg)
+    workers = _workers(cfg)
     if workers < 0 or (workers and cfg.num_envs % workers):
         raise ConfigError(f"num_workers={workers} must be 0 or divide num_envs={cfg.num_envs}")
     if (cfg.num_envs * cfg.rollout_steps) % cfg.ppo.num_minibatches:
@@ -245,7 +247,8 @@ def validate(cfg: TrainConfig) -> TrainConfig:
             where = f"{weights!r} is not a file" if weights else "no weights given"
             raise ConfigError(
                 f"METHOD=resnet needs torchvision's ImageNet resnet18 weights ({where}): "
-                "python -m experiments.convert_resnet resnet18.pth resnet18.safetensors, then "
+                "python -m experiments.tools.convert_resnet resnet18.pth resnet18.safetensors, "
+                "then "
                 f"--resnet.weights resnet18.safetensors or {RESNET_ENV_VAR}=resnet18.safetensors"
             )
         # The run records the file it used, wherever the path came from.
@@ -258,23 +261,57 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     return cfg
 
 
-def num_workers(cfg: TrainConfig) -> int:
+def _workers(cfg: TrainConfig) -> int:
     """The worker processes the run uses (``num_workers``, or the env's default)."""
     if cfg.num_workers is not None:
         return cfg.num_workers
     return 0 if cfg.env in THREADED else 2
 
 
-def num_updates(cfg: TrainConfig) -> int:
-    return cfg.steps // (cfg.num_envs * cfg.rollout_steps)
-
-
-def env_kwargs(cfg: TrainConfig) -> dict:
+def _env_kwargs(cfg: TrainConfig) -> dict:
     kwargs = {"obs_size": cfg.obs_size}
     if cfg.env in ("dtc", "hgs", "mwh"):
         kwargs["frame_skip"] = cfg.frame_skip
         kwargs["render_hud"] = cfg.render_hud
     return kwargs
+
+
+class Plan(NamedTuple):
+    """What a run needs beyond its config, derived from it once, by :func:`resolve`.
+
+    Attributes:
+      cfg: the validated :class:`TrainConfig`.
+      num_updates: PPO updates: ``steps // (num_envs x rollout_steps)``.
+      num_workers: the env worker processes (``num_workers``, or the env's default).
+      env_kwargs: what every env of the run is made with (``gymnasium.make``'s keywords).
+      obs_shape: one frame's shape, ``(H, W, C)``.
+      action_space: one env's gymnasium action space.
+    """
+
+    cfg: TrainConfig
+    num_updates: int
+    num_workers: int
+    env_kwargs: dict
+    obs_shape: tuple[int, ...]
+    action_space: object
+
+    @property
+    def batch_steps(self) -> int:
+        """Env steps per update: num_envs x rollout_steps."""
+        return self.cfg.num_envs * self.cfg.rollout_steps
+
+
+def resolve(cfg: TrainConfig, env_kwargs: dict | None = None) -> Plan:
+    """``cfg`` validated, and everything a run derives from it. ``env_kwargs``, if given,
+    replace the run's (a study's other rendering); the spaces come from one env made with them
+    (``envs.spaces``)."""
+    from vrbfn_jax import envs
+
+    cfg = validate(cfg)
+    kwargs = _env_kwargs(cfg) if env_kwargs is None else dict(env_kwargs)
+    obs_space, action_space = envs.spaces(cfg.env, kwargs)
+    updates = cfg.steps // (cfg.num_envs * cfg.rollout_steps)
+    return Plan(cfg, updates, _workers(cfg), kwargs, tuple(obs_space.shape), action_space)
 
 
 def to_dict(cfg) -> dict:

@@ -1,13 +1,20 @@
 """Test episodes the paper's way: greedy actions (or sampled), on seeds never used in training.
 
-Each env runs a fixed quota of episodes, so that short episodes are not over-counted (taking
-the first k episodes to finish from N parallel envs would favour them).
+Place in the data flow: a trained agent's jitted steps (``agent.Acting``), or uniform random
+actions -> **test episodes** on their own envs -> the summary that ``eval.json`` holds. Each env
+runs a fixed quota of episodes, so that short episodes are not over-counted (taking the first k
+episodes to finish from N parallel envs would favour them).
 """
 
 from __future__ import annotations
 
+import time
+
+import jax
+import jax.numpy as jnp
 import numpy as np
 
+from vrbfn_jax import ppo
 from vrbfn_jax.envs.vector import VectorEnv
 
 # Training env seeds derive from SeedSequence([seed, 0, update]); evaluation's from this branch.
@@ -62,9 +69,74 @@ def run_episodes(
         obs = venv.reset()
         t = 0
         while any(len(d) < q for d, q in zip(done, quota, strict=True)):
-            obs, _, _, _, info = venv.step(np.asarray(policy(obs, t)))
+            obs, _, _, _, info = venv.step(np.asarray(policy(obs, t)))  # the actions to the host
             t += 1
             for i, ep in info["episodes"]:
                 if len(done[i]) < quota[i]:
                     done[i].append(ep)
     return [ep for d in done for ep in d]
+
+
+def test_episodes(plan, policy, name: str) -> dict:
+    """``plan.cfg.eval_episodes`` test episodes of ``policy(frames, t) -> actions`` on the
+    plan's envs: eval.json's summary, ``name`` its policy."""
+    cfg = plan.cfg
+    t0 = time.perf_counter()
+    episodes = run_episodes(
+        policy,
+        cfg.env,
+        cfg.seed,
+        cfg.eval_episodes,
+        cfg.num_envs,
+        plan.num_workers,
+        plan.env_kwargs,
+        pin=cfg.pin_cpus,
+    )
+    return {
+        "policy": name,
+        "seeds": f"SeedSequence([{cfg.seed}, {EVAL_BRANCH}]) (training: [seed, 0, u])",
+        **summarise(episodes, with_success=cfg.env in ("loc", "reach")),
+        "wall_s": round(time.perf_counter() - t0, 1),
+    }
+
+
+def run_eval(plan, acting, state: ppo.TrainState, fixed, key, see=None) -> dict:
+    """Test episodes of a trained agent (``acting``: its jitted steps), greedy or sampled as
+    ``plan.cfg.eval_policy``, on the plan's envs (a study may resolve other renderings).
+
+    ``see(frames uint8[N, H, W, C], t) -> uint8[N, H, W, C]``, if given, is what the agent sees
+    instead of each frame (the studies' corrupted observations)."""
+    k_eval = jax.random.fold_in(key, 2)
+    state = ppo.for_acting(state)  # what acting reads, as in training's rollouts
+    if plan.cfg.eval_policy == "greedy":
+        act = lambda frames, t: acting.greedy_step(state, fixed, frames)
+    else:
+        act = lambda frames, t: acting.policy_step(state, fixed, frames, k_eval, jnp.int32(t))[0]
+    policy = act if see is None else (lambda frames, t: act(see(frames, t), t))
+    return test_episodes(plan, policy, plan.cfg.eval_policy)
+
+
+def random_policy(action_space, seed: int):
+    """Uniform random actions over ``action_space``, from their own seed branch:
+    ``policy(frames[N, ...], t) -> actions[N]``."""
+    import gymnasium as gym
+
+    rng = np.random.default_rng(np.random.SeedSequence([seed, EVAL_BRANCH, 1]))
+    if isinstance(action_space, gym.spaces.Discrete):
+        return lambda frames, t: rng.integers(0, action_space.n, len(frames))
+    low, high = action_space.low, action_space.high
+    return lambda frames, t: rng.uniform(low, high, (len(frames), *low.shape)).astype(low.dtype)
+
+
+def format_eval(ev: dict) -> str:
+    """An evaluation's summary as one line."""
+    n, r = ev["native_return"], ev["return"]
+    text = (
+        f"{ev['episodes']} {ev['policy']} episodes: native return {n['mean']:.3f} +- "
+        f"{n['std']:.3f}, paper return {r['mean']:.3f} +- {r['std']:.3f}, "
+        f"length {ev['length']['mean']:.1f}"
+    )
+    if "success_rate" in ev:
+        o = ev["outcome"]
+        text += f", success {ev['success_rate']:.1%} (outcome {o['mean']:.2f} +- {o['std']:.2f})"
+    return text

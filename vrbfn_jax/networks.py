@@ -70,6 +70,15 @@ def make_networks(spec: ActionSpec, hidden: int = 128, activation: str = "tanh")
     )
 
 
+def embed(trunk: nn.Module | None, trunk_params, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The heads' input and the trunk's auxiliary loss: ``trunk.apply(trunk_params, obs)`` for a
+    trainable encoder (frames uint8[B, H, W, C] -> (latent f32[B, L], loss f32[])), or ``obs``
+    as given (features f32[B, F]) and 0 when there is none."""
+    if trunk is None:
+        return obs, jnp.zeros((), jnp.float32)
+    return trunk.apply(trunk_params, obs)
+
+
 def param_count(tree) -> int:
     return int(sum(np.prod(x.shape) for x in jax.tree.leaves(tree)))
 

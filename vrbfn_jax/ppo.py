@@ -1,12 +1,16 @@
-"""PPO (Schulman et al. 2017, clipped objective) as pure jitted functions on features.
+"""PPO (Schulman et al. 2017, clipped objective): the train state and the update, pure functions.
 
-Place in the data flow: the host loop calls ``act`` once per env step on the batch of features,
-fills a :class:`Batch` of ``[T, B]`` arrays, then calls ``update(state, batch, key)`` once per
-rollout. ``update`` runs GAE and ``epochs x minibatches`` Adam steps under ``lax.scan``, as one
-compiled program. Everything fixed (VRBFN masks, frozen encoders) stays outside
-:class:`TrainState`: the features arrive already extracted. A *trainable* encoder (the paper's
-CNN and CNNauto) is the learner's ``trunk``: a Flax module ``obs -> (latent, aux_loss)`` whose
-params sit in the train state and the optimiser beside the heads', so that ``obs`` are frames.
+Place in the data flow: the agent (``vrbfn_jax.agent``) acts with :func:`act` once per env step
+and the rollout fills a :class:`Batch` of ``[T, B]`` arrays; :func:`update` then runs GAE and
+``epochs x minibatches`` Adam steps on the loss of ``vrbfn_jax.losses`` under ``lax.scan``, as
+one compiled program. :class:`TrainState` holds one :class:`Params` pytree (actor, critic and a
+trainable encoder's trunk) that the optimiser sees as it is. Everything fixed (VRBFN masks,
+frozen encoders) stays outside it: their features arrive extracted. A *trainable* encoder (the
+paper's CNN and CNNauto) is the ``trunk``, a Flax module ``obs -> (latent, aux_loss)``, and
+``obs`` are then frames.
+
+Every function here is module-level and takes the learner's static :class:`Parts` first;
+:func:`make_learner` only binds a config to them (and jits them):
 
     learner = make_learner(PPOConfig(), ActionSpec("discrete", 4), num_updates=1000)
     state   = learner.init(key, obs_shape=(1002,))
@@ -17,6 +21,7 @@ params sit in the train state and the optimiser beside the heads', so that ``obs
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -26,6 +31,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from vrbfn_jax import losses
 from vrbfn_jax import networks as nets
 from vrbfn_jax.networks import ActionSpec
 
@@ -95,23 +101,34 @@ class PPOConfig:
 
 
 @flax.struct.dataclass
+class Params:
+    """Everything the optimiser trains, as one pytree.
+
+    Attributes:
+      actor, critic: Flax params of the two heads.
+      trunk: the trainable encoder's Flax params; ``{}`` when the features arrive extracted.
+    """
+
+    actor: dict
+    critic: dict
+    trunk: dict = flax.struct.field(default_factory=dict)
+
+
+@flax.struct.dataclass
 class TrainState:
     """Everything that training changes. Fixed model parts live beside it, never in here.
 
     Attributes:
-      actor_params, critic_params: Flax params of the two heads.
-      opt_state: the optax state over ``{"actor": ..., "critic": ...}`` (and ``"trunk"``).
-      update_step: int32[], updates done so far (drives the std schedule).
+      params: the :class:`Params`.
+      opt_state: the optax state over ``params``.
+      update_step: int32[], updates done so far (drives the lr and std schedules).
       env_steps: int32[], environment steps consumed so far.
     """
 
-    actor_params: dict
-    critic_params: dict
+    params: Params
     opt_state: optax.OptState
     update_step: jax.Array
     env_steps: jax.Array
-    trunk_params: dict = flax.struct.field(default_factory=dict)
-    """The trainable encoder's Flax params; ``{}`` when the features arrive extracted."""
 
 
 def for_acting(state: TrainState) -> TrainState:
@@ -120,9 +137,22 @@ def for_acting(state: TrainState) -> TrainState:
     return state.replace(opt_state=())
 
 
+def upgrade_layout(raw: dict) -> dict:
+    """A checkpointed train state of the layout before :class:`Params` (``actor_params``,
+    ``critic_params``, ``trunk_params`` beside the optimiser's state), as nested dicts, in this
+    one's names; a state of this layout is returned as it is. The optimiser's state needs no
+    change: it was kept over a dict of the same names."""
+    if "params" in raw:
+        return raw
+    params = {"actor": raw["actor_params"], "critic": raw["critic_params"]}
+    params["trunk"] = raw.get("trunk_params") or {}
+    keep = ("opt_state", "update_step", "env_steps")
+    return {"params": params, **{k: raw[k] for k in keep}}
+
+
 @flax.struct.dataclass
 class Batch:
-    """One rollout of T steps from B envs. ``obs`` are the features the heads consume.
+    """One rollout of T steps from B envs. ``obs`` are what the heads' input is computed from.
 
     Attributes:
       obs: float32[T, B, F] features, or uint8[T, B, H, W, C] frames for a learner with a trunk.
@@ -145,100 +175,6 @@ class Batch:
     truncated: jax.Array
 
 
-# ----------------------------------------------------------------------------------------------
-# GAE
-
-
-def _check_tb(named: dict[str, jax.Array]) -> tuple[int, int]:
-    shapes = {k: tuple(v.shape) for k, v in named.items()}
-    first = next(iter(shapes.values()))
-    if len(first) != 2 or any(s != first for s in shapes.values()):
-        desc = ", ".join(f"{k}{list(s)}" for k, s in shapes.items())
-        raise ValueError(f"expected arrays of one shape [T, B]; got {desc}")
-    return first
-
-
-@jax.jit
-def _gae(rewards, values, next_values, terminated, truncated, gamma, lam):
-    term = terminated.astype(jnp.float32)
-    done = jnp.logical_or(terminated, truncated).astype(jnp.float32)
-    deltas = rewards + gamma * (1.0 - term) * next_values - values
-
-    def back(adv_next, x):
-        delta_t, done_t = x
-        adv_t = delta_t + gamma * lam * (1.0 - done_t) * adv_next
-        return adv_t, adv_t
-
-    _, adv = jax.lax.scan(back, jnp.zeros_like(rewards[0]), (deltas, done), reverse=True)
-    return adv, adv + values
-
-
-def gae(rewards, values, next_values, terminated, truncated, gamma, lam):
-    """Generalised advantage estimation over a ``[T, B]`` rollout.
-
-    delta_t = r_t + gamma (1 - terminated_t) V(s_{t+1}) - V(s_t)
-    A_t     = delta_t + gamma lam (1 - (terminated_t or truncated_t)) A_{t+1}
-
-    Args:
-      rewards, values, next_values: float32[T, B]; ``next_values[t]`` is V(s_{t+1}), the real
-        final observation's value on a truncated step, so time limits bootstrap.
-      terminated, truncated: bool[T, B].
-      gamma, lam: discount and GAE lambda.
-
-    Returns:
-      (advantages, returns), both float32[T, B]; returns = advantages + values.
-    """
-    _check_tb(
-        {
-            "rewards": rewards,
-            "values": values,
-            "next_values": next_values,
-            "terminated": terminated,
-            "truncated": truncated,
-        }
-    )
-    return _gae(
-        jnp.asarray(rewards, jnp.float32),
-        jnp.asarray(values, jnp.float32),
-        jnp.asarray(next_values, jnp.float32),
-        jnp.asarray(terminated, bool),
-        jnp.asarray(truncated, bool),
-        jnp.float32(gamma),
-        jnp.float32(lam),
-    )
-
-
-# ----------------------------------------------------------------------------------------------
-# The learner
-
-
-class Learner(NamedTuple):
-    """PPO's pure functions for one config and action space.
-
-    Attributes:
-      init: ``(key, obs_shape) -> TrainState``.
-      act: ``(state, obs[B, ...], key) -> (action[B], log_prob f32[B], value f32[B])``, sampled.
-      act_greedy: ``(state, obs[B, ...]) -> action[B]``, the most probable action (evaluation).
-      value: ``(state, obs[B, ...]) -> f32[B]``.
-      embed: ``(state, obs[B, ...]) -> f32[B, F]``, the heads' input (the trunk's latent, or the
-        features as given).
-      update: ``(state, Batch, key) -> (state, metrics)``, jitted as a whole.
-      std: ``(update_step) -> f32[]``, the scheduled Gaussian std (continuous actions).
-    """
-
-    config: PPOConfig
-    spec: ActionSpec
-    networks: nets.Networks
-    num_updates: int
-    init: Callable
-    act: Callable
-    act_greedy: Callable
-    value: Callable
-    embed: Callable
-    update: Callable
-    std: Callable
-
-
 METRIC_NAMES = (
     "loss",
     "policy_loss",
@@ -254,6 +190,228 @@ METRIC_NAMES = (
 )
 
 
+class Parts(NamedTuple):
+    """What every function of the learner is bound to: fixed for one run.
+
+    Attributes:
+      config: the :class:`PPOConfig`.
+      spec: the action space.
+      networks: the two heads.
+      trunk: the trainable encoder, or None.
+      num_updates: the length of the lr and std schedules.
+      tx: the optimiser (global-norm clipping, then Adam on the lr schedule).
+      lr: ``(optimiser step) -> lr``.
+      loss: :func:`vrbfn_jax.losses.ppo_loss` with its settings bound.
+    """
+
+    config: PPOConfig
+    spec: ActionSpec
+    networks: nets.Networks
+    trunk: nn.Module | None
+    num_updates: int
+    tx: optax.GradientTransformation
+    lr: Callable
+    loss: Callable
+
+
+def std_at(parts: Parts, update_step: jax.Array) -> jax.Array:
+    """The Gaussian's std at ``update_step``: linear from ``std_start`` to ``std_end``."""
+    cfg = parts.config
+    frac = jnp.clip(update_step / max(parts.num_updates - 1, 1), 0.0, 1.0)
+    return jnp.float32(cfg.std_start) + frac * jnp.float32(cfg.std_end - cfg.std_start)
+
+
+def init(parts: Parts, key: jax.Array, obs_shape: tuple[int, ...], obs_dtype=jnp.float32):
+    """A fresh :class:`TrainState` for inputs ``obs_dtype[B, *obs_shape]``."""
+    k_a, k_c = jax.random.split(key)
+    dummy = jnp.zeros((1, *obs_shape), obs_dtype)
+    trunk_params = {}
+    if parts.trunk is not None:
+        trunk_params = parts.trunk.init(jax.random.fold_in(key, 2), dummy)
+        dummy = parts.trunk.apply(trunk_params, dummy)[0]
+    params = Params(
+        parts.networks.actor.init(k_a, dummy), parts.networks.critic.init(k_c, dummy), trunk_params
+    )
+    zero = jnp.zeros((), jnp.int32)
+    return TrainState(params, parts.tx.init(params), zero, zero)
+
+
+def act(parts: Parts, state: TrainState, obs: jax.Array, key: jax.Array):
+    """``obs[B, ...] -> (action[B], log_prob f32[B], value f32[B])``, the action sampled."""
+    x, _ = nets.embed(parts.trunk, state.params.trunk, obs)
+    out = parts.networks.actor.apply(state.params.actor, x)
+    std = std_at(parts, state.update_step)
+    action = nets.sample(parts.spec, out, std, key)
+    value = parts.networks.critic.apply(state.params.critic, x)[..., 0]
+    return action, nets.log_prob(parts.spec, out, std, action), value
+
+
+def act_greedy(parts: Parts, state: TrainState, obs: jax.Array) -> jax.Array:
+    """``obs[B, ...] -> action[B]``, the most probable action (the paper's evaluation)."""
+    x, _ = nets.embed(parts.trunk, state.params.trunk, obs)
+    return nets.mode(parts.spec, parts.networks.actor.apply(state.params.actor, x))
+
+
+def value(parts: Parts, state: TrainState, obs: jax.Array) -> jax.Array:
+    """``obs[B, ...] -> V f32[B]``."""
+    x, _ = nets.embed(parts.trunk, state.params.trunk, obs)
+    return parts.networks.critic.apply(state.params.critic, x)[..., 0]
+
+
+def heads_input(parts: Parts, state: TrainState, obs: jax.Array) -> jax.Array:
+    """``obs[B, ...] -> f32[B, F]``, what the heads read: the trunk's latent, or ``obs``."""
+    return nets.embed(parts.trunk, state.params.trunk, obs)[0].astype(jnp.float32)
+
+
+def minibatch_step(parts: Parts, carry, data: dict):
+    """One Adam step on one minibatch: ``((params, opt_state, std), data) -> (carry, metrics)``."""
+    params, opt_state, std = carry
+    (loss, aux), grads = jax.value_and_grad(parts.loss, has_aux=True)(params, data, std)
+    grad_norm = optax.tree.norm(grads)
+    updates, new_opt_state = parts.tx.update(grads, opt_state, params)
+    params = optax.apply_updates(params, updates)
+    finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
+    metrics = {
+        "loss": loss,
+        **aux,
+        "grad_norm": grad_norm,
+        "nonfinite": (~finite).astype(jnp.float32),
+    }
+    return (params, new_opt_state, std), metrics
+
+
+def _flat_rollout(parts: Parts, batch: Batch) -> dict:
+    """The rollout's samples for the minibatches: ``[T, B, ...] -> [T*B, ...]``, with GAE's
+    advantages and returns."""
+    cfg = parts.config
+    adv, ret = losses.gae_unchecked(
+        batch.rewards.astype(jnp.float32),
+        batch.values.astype(jnp.float32),
+        batch.next_values.astype(jnp.float32),
+        batch.terminated.astype(bool),
+        batch.truncated.astype(bool),
+        jnp.float32(cfg.gamma),
+        jnp.float32(cfg.gae_lambda),
+    )
+    flat = {
+        # Frames stay uint8 (4x less to shuffle); the trunk converts them.
+        "obs": batch.obs if parts.trunk is not None else batch.obs.astype(jnp.float32),
+        "actions": batch.actions,
+        "log_probs": batch.log_probs.astype(jnp.float32),
+        "values": batch.values.astype(jnp.float32),
+        "advantages": adv,
+        "returns": ret,
+    }
+    n = batch.rewards.shape[0] * batch.rewards.shape[1]
+    return jax.tree.map(lambda x: x.reshape(n, *x.shape[2:]), flat)
+
+
+def update(parts: Parts, state: TrainState, batch: Batch, key: jax.Array):
+    """One PPO update on a rollout: ``(state, Batch, key) -> (state, metrics f32[] each)``.
+
+    ``epochs`` passes, each over a fresh permutation of the T*B samples cut into
+    ``num_minibatches`` minibatches. A non-finite loss or gradient anywhere rejects the whole
+    update: the state comes back unchanged and ``metrics["nonfinite"]`` is 1, so the host loop
+    stops instead of training on poison."""
+    cfg = parts.config
+    flat = _flat_rollout(parts, batch)
+    n = flat["returns"].shape[0]
+    std = std_at(parts, state.update_step)
+    mb_size = n // cfg.num_minibatches
+
+    def epoch(carry, k):
+        perm = jax.random.permutation(k, n)
+        mbs = jax.tree.map(
+            lambda x: x[perm].reshape(cfg.num_minibatches, mb_size, *x.shape[1:]), flat
+        )
+        return jax.lax.scan(functools.partial(minibatch_step, parts), carry, mbs)
+
+    (params, opt_state, _), metrics = jax.lax.scan(
+        epoch, (state.params, state.opt_state, std), jax.random.split(key, cfg.epochs)
+    )
+    metrics = jax.tree.map(jnp.mean, metrics)
+    ok = metrics["nonfinite"] == 0
+    # recon_loss is NaN by design where nothing is reconstructed: not a failure.
+    metrics["nonfinite"] = (~ok).astype(jnp.float32)
+    metrics["std"] = std
+    metrics["lr"] = jnp.asarray(parts.lr(state.update_step * cfg.epochs * cfg.num_minibatches))
+    new_state = state.replace(
+        params=params,
+        opt_state=opt_state,
+        update_step=state.update_step + 1,
+        env_steps=state.env_steps + n,
+    )
+    new_state = jax.tree.map(lambda a, b: jnp.where(ok, a, b), new_state, state)
+    return new_state, metrics
+
+
+def check_batch(parts: Parts, batch: Batch) -> None:
+    """A ValueError that names what is wrong with ``batch``'s shapes, before ``update`` runs."""
+    t, b = losses.check_tb(
+        {
+            "rewards": batch.rewards,
+            "values": batch.values,
+            "next_values": batch.next_values,
+            "log_probs": batch.log_probs,
+            "terminated": batch.terminated,
+            "truncated": batch.truncated,
+        }
+    )
+    spec, k = parts.spec, parts.config.num_minibatches
+    want_actions = (t, b) if spec.kind == "discrete" else (t, b, spec.n)
+    if tuple(batch.actions.shape) != want_actions:
+        raise ValueError(
+            f"actions have shape {tuple(batch.actions.shape)}, expected {want_actions} "
+            f"for a {spec.kind} action space of size {spec.n}"
+        )
+    if tuple(batch.obs.shape[:2]) != (t, b):
+        raise ValueError(f"obs have shape {tuple(batch.obs.shape)}, expected [{t}, {b}, ...]")
+    if (t * b) % k:
+        raise ValueError(f"T*B = {t}*{b} = {t * b} is not divisible by num_minibatches={k}")
+
+
+def _checked(parts: Parts, jitted: Callable, state: TrainState, batch: Batch, key: jax.Array):
+    check_batch(parts, batch)
+    return jitted(state, batch, key)
+
+
+class Learner(NamedTuple):
+    """PPO's functions bound to one config and action space.
+
+    Attributes:
+      parts: what they are bound to (:class:`Parts`).
+      init: ``(key, obs_shape, obs_dtype) -> TrainState``.
+      act: ``(state, obs[B, ...], key) -> (action[B], log_prob f32[B], value f32[B])``, sampled.
+      act_greedy: ``(state, obs[B, ...]) -> action[B]``, the most probable action (evaluation).
+      value: ``(state, obs[B, ...]) -> f32[B]``.
+      embed: ``(state, obs[B, ...]) -> f32[B, F]``, the heads' input (the trunk's latent, or the
+        features as given).
+      update: ``(state, Batch, key) -> (state, metrics)``, checked, then jitted as a whole.
+      std: ``(update_step) -> f32[]``, the scheduled Gaussian std (continuous actions).
+    """
+
+    parts: Parts
+    init: Callable
+    act: Callable
+    act_greedy: Callable
+    value: Callable
+    embed: Callable
+    update: Callable
+    std: Callable
+
+    @property
+    def config(self) -> PPOConfig:
+        return self.parts.config
+
+    @property
+    def spec(self) -> ActionSpec:
+        return self.parts.spec
+
+    @property
+    def networks(self) -> nets.Networks:
+        return self.parts.networks
+
+
 def make_learner(
     config: PPOConfig,
     spec: ActionSpec,
@@ -261,7 +419,7 @@ def make_learner(
     trunk: nn.Module | None = None,
     aux_coef: float = 0.0,
 ) -> Learner:
-    """Builds the PPO functions. ``num_updates`` is the length of the lr and std schedules.
+    """PPO's functions for ``config``; ``num_updates`` is the length of the lr and std schedules.
 
     ``trunk``: an optional trainable encoder, ``trunk.apply(params, obs) -> (latent [B, L],
     aux_loss [])``, trained by the PPO loss plus ``aux_coef * aux_loss`` (CNNauto's
@@ -273,195 +431,31 @@ def make_learner(
     if spec.kind not in ("discrete", "continuous") or spec.n < 1:
         raise ValueError(f"invalid action spec {spec}; kind: discrete|continuous, n >= 1")
     cfg = config
-    net = nets.make_networks(spec, cfg.hidden, cfg.activation)
     opt_steps = num_updates * cfg.epochs * cfg.num_minibatches
-    lr_fn = optax.linear_schedule(cfg.lr, 0.0, opt_steps) if cfg.anneal_lr else (lambda _: cfg.lr)
-    tx = optax.chain(
-        optax.clip_by_global_norm(cfg.max_grad_norm),
-        optax.adam(lr_fn, eps=cfg.adam_eps),
+    lr = optax.linear_schedule(cfg.lr, 0.0, opt_steps) if cfg.anneal_lr else (lambda _: cfg.lr)
+    tx = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(lr, eps=cfg.adam_eps))
+    networks = nets.make_networks(spec, cfg.hidden, cfg.activation)
+    loss = functools.partial(
+        losses.ppo_loss,
+        networks=networks,
+        spec=spec,
+        trunk=trunk,
+        clip_eps=cfg.clip_eps,
+        ent_coef=cfg.ent_coef,
+        vf_coef=cfg.vf_coef,
+        norm_adv=cfg.norm_adv,
+        clip_value=cfg.clip_value,
+        aux_coef=aux_coef,
     )
-
-    def std_fn(update_step):
-        frac = jnp.clip(update_step / max(num_updates - 1, 1), 0.0, 1.0)
-        return jnp.float32(cfg.std_start) + frac * jnp.float32(cfg.std_end - cfg.std_start)
-
-    reconstructs = bool(getattr(trunk, "reconstructs", False))
-
-    def embed(trunk_params, obs):
-        """obs -> (the heads' input, aux loss): the trunk's latent, or the features as given."""
-        if trunk is None:
-            return obs, jnp.zeros((), jnp.float32)
-        return trunk.apply(trunk_params, obs)
-
-    def init(key: jax.Array, obs_shape: tuple[int, ...], obs_dtype=jnp.float32) -> TrainState:
-        k_a, k_c = jax.random.split(key)
-        dummy = jnp.zeros((1, *obs_shape), obs_dtype)
-        params = {}
-        if trunk is not None:
-            trunk_params = trunk.init(jax.random.fold_in(key, 2), dummy)
-            dummy = trunk.apply(trunk_params, dummy)[0]
-            params["trunk"] = trunk_params
-        actor_params = net.actor.init(k_a, dummy)
-        critic_params = net.critic.init(k_c, dummy)
-        opt_state = tx.init({"actor": actor_params, "critic": critic_params, **params})
-        zero = jnp.zeros((), jnp.int32)
-        return TrainState(
-            actor_params, critic_params, opt_state, zero, zero, params.get("trunk", {})
-        )
-
-    @jax.jit
-    def act(state: TrainState, obs: jax.Array, key: jax.Array):
-        x, _ = embed(state.trunk_params, obs)
-        out = net.actor.apply(state.actor_params, x)
-        std = std_fn(state.update_step)
-        action = nets.sample(spec, out, std, key)
-        value = net.critic.apply(state.critic_params, x)[..., 0]
-        return action, nets.log_prob(spec, out, std, action), value
-
-    @jax.jit
-    def act_greedy(state: TrainState, obs: jax.Array):
-        x, _ = embed(state.trunk_params, obs)
-        return nets.mode(spec, net.actor.apply(state.actor_params, x))
-
-    @jax.jit
-    def value(state: TrainState, obs: jax.Array):
-        x, _ = embed(state.trunk_params, obs)
-        return net.critic.apply(state.critic_params, x)[..., 0]
-
-    @jax.jit
-    def heads_input(state: TrainState, obs: jax.Array):
-        return embed(state.trunk_params, obs)[0].astype(jnp.float32)
-
-    def loss_fn(params, mb, std):
-        x, aux_loss = embed(params.get("trunk"), mb["obs"])
-        out = net.actor.apply(params["actor"], x)
-        v = net.critic.apply(params["critic"], x)[..., 0]
-        logp = nets.log_prob(spec, out, std, mb["actions"])
-        log_ratio = logp - mb["log_probs"]
-        ratio = jnp.exp(log_ratio)
-        adv = mb["advantages"]
-        if cfg.norm_adv:
-            adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-        pg_loss = jnp.maximum(
-            -adv * ratio, -adv * jnp.clip(ratio, 1.0 - cfg.clip_eps, 1.0 + cfg.clip_eps)
-        ).mean()
-        v_loss = (v - mb["returns"]) ** 2
-        if cfg.clip_value:
-            v_clip = mb["values"] + jnp.clip(v - mb["values"], -cfg.clip_eps, cfg.clip_eps)
-            v_loss = jnp.maximum(v_loss, (v_clip - mb["returns"]) ** 2)
-        v_loss = 0.5 * v_loss.mean()
-        ent = nets.entropy(spec, out, std).mean()
-        loss = pg_loss - cfg.ent_coef * ent + cfg.vf_coef * v_loss
-        if trunk is not None and aux_coef:
-            loss = loss + aux_coef * aux_loss
-        aux = {
-            "recon_loss": aux_loss if reconstructs else jnp.float32(jnp.nan),
-            "policy_loss": pg_loss,
-            "value_loss": v_loss,
-            "entropy": ent,
-            "approx_kl": ((ratio - 1.0) - log_ratio).mean(),
-            "clip_frac": (jnp.abs(ratio - 1.0) > cfg.clip_eps).mean(),
-        }
-        return loss, aux
-
-    def minibatch_step(carry, mb):
-        params, opt_state, std = carry
-        (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, mb, std)
-        grad_norm = optax.tree.norm(grads)
-        updates, new_opt_state = tx.update(grads, opt_state, params)
-        params = optax.apply_updates(params, updates)
-        finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
-        metrics = {
-            "loss": loss,
-            **aux,
-            "grad_norm": grad_norm,
-            "nonfinite": (~finite).astype(jnp.float32),
-        }
-        return (params, new_opt_state, std), metrics
-
-    @jax.jit
-    def _update(state: TrainState, batch: Batch, key: jax.Array):
-        t, b = batch.rewards.shape
-        n = t * b
-        adv, ret = _gae(
-            batch.rewards.astype(jnp.float32),
-            batch.values.astype(jnp.float32),
-            batch.next_values.astype(jnp.float32),
-            batch.terminated.astype(bool),
-            batch.truncated.astype(bool),
-            jnp.float32(cfg.gamma),
-            jnp.float32(cfg.gae_lambda),
-        )
-        flat = {
-            # Frames stay uint8 (4x less to shuffle); the trunk converts them.
-            "obs": batch.obs if trunk is not None else batch.obs.astype(jnp.float32),
-            "actions": batch.actions,
-            "log_probs": batch.log_probs.astype(jnp.float32),
-            "values": batch.values.astype(jnp.float32),
-            "advantages": adv,
-            "returns": ret,
-        }
-        flat = jax.tree.map(lambda x: x.reshape(n, *x.shape[2:]), flat)
-        std = std_fn(state.update_step)
-        mb_size = n // cfg.num_minibatches
-
-        def epoch(carry, k):
-            perm = jax.random.permutation(k, n)
-            mbs = jax.tree.map(
-                lambda x: x[perm].reshape(cfg.num_minibatches, mb_size, *x.shape[1:]), flat
-            )
-            return jax.lax.scan(minibatch_step, carry, mbs)
-
-        params = {"actor": state.actor_params, "critic": state.critic_params}
-        if trunk is not None:
-            params["trunk"] = state.trunk_params
-        (params, opt_state, _), metrics = jax.lax.scan(
-            epoch, (params, state.opt_state, std), jax.random.split(key, cfg.epochs)
-        )
-        metrics = jax.tree.map(jnp.mean, metrics)
-        ok = metrics["nonfinite"] == 0
-        # recon_loss is NaN by design where nothing is reconstructed: not a failure.
-        metrics["nonfinite"] = (~ok).astype(jnp.float32)
-        metrics["std"] = std
-        metrics["lr"] = jnp.asarray(lr_fn(state.update_step * cfg.epochs * cfg.num_minibatches))
-        new_state = state.replace(
-            actor_params=params["actor"],
-            critic_params=params["critic"],
-            trunk_params=params.get("trunk", {}),
-            opt_state=opt_state,
-            update_step=state.update_step + 1,
-            env_steps=state.env_steps + n,
-        )
-        # A non-finite loss or gradient anywhere rejects the whole update: the state comes back
-        # unchanged and the metric flags it, so the host loop stops instead of training on poison.
-        new_state = jax.tree.map(lambda a, b: jnp.where(ok, a, b), new_state, state)
-        return new_state, metrics
-
-    def update(state: TrainState, batch: Batch, key: jax.Array):
-        t, b = _check_tb(
-            {
-                "rewards": batch.rewards,
-                "values": batch.values,
-                "next_values": batch.next_values,
-                "log_probs": batch.log_probs,
-                "terminated": batch.terminated,
-                "truncated": batch.truncated,
-            }
-        )
-        want_actions = (t, b) if spec.kind == "discrete" else (t, b, spec.n)
-        if tuple(batch.actions.shape) != want_actions:
-            raise ValueError(
-                f"actions have shape {tuple(batch.actions.shape)}, expected {want_actions} "
-                f"for a {spec.kind} action space of size {spec.n}"
-            )
-        if tuple(batch.obs.shape[:2]) != (t, b):
-            raise ValueError(f"obs have shape {tuple(batch.obs.shape)}, expected [{t}, {b}, ...]")
-        if (t * b) % cfg.num_minibatches:
-            raise ValueError(
-                f"T*B = {t}*{b} = {t * b} is not divisible by num_minibatches={cfg.num_minibatches}"
-            )
-        return _update(state, batch, key)
-
+    parts = Parts(cfg, spec, networks, trunk, num_updates, tx, lr, loss)
+    bind = functools.partial
     return Learner(
-        cfg, spec, net, num_updates, init, act, act_greedy, value, heads_input, update, std_fn
+        parts,
+        init=bind(init, parts),
+        act=jax.jit(bind(act, parts)),
+        act_greedy=jax.jit(bind(act_greedy, parts)),
+        value=jax.jit(bind(value, parts)),
+        embed=jax.jit(bind(heads_input, parts)),
+        update=bind(_checked, parts, jax.jit(bind(update, parts))),
+        std=bind(std_at, parts),
     )

@@ -2,7 +2,7 @@
 pre-trained once per env and extractor seed and cached for every PPO seed that needs it.
 
 Place in the data flow: random-action envs -> **frames** -> autoencoder training -> the cached
-params that ``methods.auto`` loads as its frozen extractor.
+params that ``agent.auto`` loads as its frozen extractor.
 
 The cache, ``<runs>/<env>/auto/pretrained/seed<k>/``, holds ``config.json`` (what the cache was
 made with: a different config is refused, as a run directory's), ``frames.npy`` (the data set,
@@ -43,10 +43,10 @@ def cache_path(cfg: C.TrainConfig) -> Path:
     return Path(cfg.runs).resolve() / cfg.env / "auto" / "pretrained" / f"seed{cfg.auto.seed}"
 
 
-def gather_kwargs(cfg: C.TrainConfig) -> dict:
+def gather_kwargs(plan: C.Plan) -> dict:
     """The env as the frames are gathered: ViZDoom at frame skip 1, so that the random skip
     counts engine tics (paper: "random skip frames between 1 and 10")."""
-    kwargs = dict(C.env_kwargs(cfg))
+    kwargs = dict(plan.env_kwargs)
     if "frame_skip" in kwargs:
         kwargs["frame_skip"] = 1
     return kwargs
@@ -57,10 +57,11 @@ def gather_kwargs(cfg: C.TrainConfig) -> dict:
 LENGTH_FIELDS = ("epochs", "plateau")
 
 
-def cache_config(cfg: C.TrainConfig) -> dict:
+def cache_config(plan: C.Plan) -> dict:
     """What decides the autoencoder: the env's frames and the pretraining settings."""
+    cfg = plan.cfg
     auto = {k: v for k, v in dataclasses.asdict(cfg.auto).items() if k not in LENGTH_FIELDS}
-    return {"env": cfg.env, "env_kwargs": gather_kwargs(cfg), "auto": auto}
+    return {"env": cfg.env, "env_kwargs": gather_kwargs(plan), "auto": auto}
 
 
 def stop_epoch(heldout: list[float], epochs: int, plateau: float) -> int | None:
@@ -123,12 +124,9 @@ def gather_frames(
     return out
 
 
-def _refuse_or_reset(path: Path, cfg: C.TrainConfig, log) -> None:
-    want = cache_config(cfg)
-    saved = rundir.read_config(path)
-    if saved is None:
-        return
-    diffs = C.differences(saved, want)
+def _refuse_or_reset(path: Path, plan: C.Plan, log) -> None:
+    cfg = plan.cfg
+    diffs = rundir.compare(path, cache_config(plan))
     if not diffs:
         return
     if not cfg.overwrite:
@@ -162,51 +160,72 @@ def _read_losses(path: Path) -> dict | None:
     return json.loads(f.read_text()) if f.exists() else None
 
 
-def ensure(cfg: C.TrainConfig, log=print, progress: bool | None = None) -> Path:
+def ensure(plan: C.Plan, log=print, progress: bool | None = None) -> Path:
     """Pre-trains ``cfg``'s autoencoder until :func:`stop_epoch` unless the cache holds that
     pass already (a cache trained further serves it as it is). Returns the cache path.
 
     The cache is shared by every PPO seed: one command builds it at a time, holding its lock;
     another auto run waits for it (a sweep's auto cells start together), then reuses it."""
+    cfg = plan.cfg
     with lock.hold(cache_path(cfg), cfg.break_lock, log, wait=True):
-        return _ensure(cfg, log, progress)
+        return _ensure(plan, log, progress)
 
 
-def _ensure(cfg: C.TrainConfig, log, progress: bool | None) -> Path:
+def _ensure(plan: C.Plan, log, progress: bool | None) -> Path:
+    cfg = plan.cfg
     stamp = record.begin()
     path = cache_path(cfg)
-    _refuse_or_reset(path, cfg, log)
+    _refuse_or_reset(path, plan, log)
     a = cfg.auto
     done = _read_losses(path)
     if done is not None and done.get("used") == stop_epoch(done["heldout"], a.epochs, a.plateau):
         return path
     use_bar = sys.stderr.isatty() if progress is None else progress
     path.mkdir(parents=True, exist_ok=True)
-    record.write_json(path / "config.json", {"config": cache_config(cfg)}, stamp)
+    record.write_json(path / "config.json", {"config": cache_config(plan)}, stamp)
     t0 = time.perf_counter()
+    frames = _frames(plan, path, log, use_bar)
+    train_idx, val_idx = _split(frames, a.heldout, a.seed)
+    model, params, history, used = _pretrain(cfg, path, frames, train_idx, val_idx, log, use_bar)
+    gain = 1.0 - history["heldout"][used] / history["heldout"][used - 1]
+    why = "the held-out plateau" if used < a.epochs else f"the most epochs, {a.epochs}"
+    log(f"auto: using epoch {used} ({why}; held-out gain of that pass {gain:.1%})")
+    _plot(path, history, used, frames[val_idx[:8]], model, params, cfg.env)
+    losses = {
+        **history,
+        "used": used,
+        "wall_s": round(time.perf_counter() - t0, 1),
+        "steps": used * max(1, len(train_idx) // a.batch_size),
+    }
+    record.write_json(path / "losses.json", losses, stamp)
+    log(f"auto: pre-trained ({losses['wall_s']:.0f} s this call): {path}")
+    return path
+
+
+def _frames(plan: C.Plan, path: Path, log, use_bar: bool) -> np.ndarray:
+    """The cache's random-action frames, gathered once (``frames.npy``, whole or absent)."""
+    cfg, a = plan.cfg, plan.cfg.auto
     data = path / "frames.npy"
     if data.exists():
-        frames = np.load(data)
-    else:
-        log(f"auto: gathering {a.frames:,} random-action frames (skip 1..{a.max_skip}) ...")
-        frames = gather_frames(
-            cfg.env,
-            gather_kwargs(cfg),
-            a.frames,
-            a.max_skip,
-            a.seed,
-            cfg.num_envs,
-            C.num_workers(cfg),
-            use_bar,
-        )
-        np.save(path / "frames.tmp.npy", frames)
-        (path / "frames.tmp.npy").rename(data)  # complete or absent
-    train_idx, val_idx = _split(frames, a.heldout, a.seed)
+        return np.load(data)
+    log(f"auto: gathering {a.frames:,} random-action frames (skip 1..{a.max_skip}) ...")
+    frames = gather_frames(
+        cfg.env,
+        gather_kwargs(plan),
+        a.frames,
+        a.max_skip,
+        a.seed,
+        cfg.num_envs,
+        plan.num_workers,
+        use_bar,
+    )
+    np.save(path / "frames.tmp.npy", frames)
+    (path / "frames.tmp.npy").rename(data)
+    return frames
 
-    model, params, tx = _like(cfg)
-    key = jax.random.key(a.seed)
-    steps_per_epoch = max(1, len(train_idx) // a.batch_size)
-    opt_state = tx.init(params)
+
+def _steps(model, tx, frames: np.ndarray, val_idx: np.ndarray):
+    """The jitted Adam step on a minibatch, and the held-out MSE of a params tree."""
 
     def loss_fn(p, x):
         return cnn.reconstruction_loss(model.apply(p, x), x)
@@ -217,9 +236,7 @@ def _ensure(cfg: C.TrainConfig, log, progress: bool | None) -> Path:
         upd, o = tx.update(g, o, p)
         return optax.apply_updates(p, upd), o, loss
 
-    @jax.jit
-    def eval_loss(p, x):
-        return loss_fn(p, x)
+    eval_loss = jax.jit(loss_fn)
 
     def heldout_loss(p) -> float:
         chunks = np.array_split(val_idx, max(1, len(val_idx) // 1024))
@@ -228,6 +245,18 @@ def _ensure(cfg: C.TrainConfig, log, progress: bool | None) -> Path:
             / len(val_idx)
         )
 
+    return step, heldout_loss
+
+
+def _pretrain(cfg: C.TrainConfig, path, frames, train_idx, val_idx, log, use_bar):
+    """Passes over the frames until :func:`stop_epoch`, each checkpointed in the cache (resumed
+    from the last): ``(model, the params of the pass used, history, that pass)``."""
+    a = cfg.auto
+    model, params, tx = _like(cfg)
+    key = jax.random.key(a.seed)
+    steps_per_epoch = max(1, len(train_idx) // a.batch_size)
+    opt_state = tx.init(params)
+    step, heldout_loss = _steps(model, tx, frames, val_idx)
     ckpt = rundir.Checkpoints(path, keep=None)  # every pass: a shorter config loads its own
     found = ckpt.restore_latest({"params": params, "opt": opt_state}, log=log)
     if found is not None:
@@ -281,19 +310,7 @@ def _ensure(cfg: C.TrainConfig, log, progress: bool | None) -> Path:
         if bar is not None:
             bar.close()
         ckpt.close()
-    gain = 1.0 - history["heldout"][used] / history["heldout"][used - 1]
-    why = "the held-out plateau" if used < a.epochs else f"the most epochs, {a.epochs}"
-    log(f"auto: using epoch {used} ({why}; held-out gain of that pass {gain:.1%})")
-    _plot(path, history, used, frames[val_idx[:8]], model, params, cfg.env)
-    losses = {
-        **history,
-        "used": used,
-        "wall_s": round(time.perf_counter() - t0, 1),
-        "steps": used * steps_per_epoch,
-    }
-    record.write_json(path / "losses.json", losses, stamp)
-    log(f"auto: pre-trained ({losses['wall_s']:.0f} s this call): {path}")
-    return path
+    return model, params, history, used
 
 
 def load(cfg: C.TrainConfig) -> dict:

@@ -7,8 +7,9 @@ normalisation -> ResNet18 without its last layer -> global average pooling -> ``
     params = resnet.load("resnet18.safetensors")   # a torchvision resnet18 state dict
     feats = resnet.features(params, frames)         # float32[..., 512]
 
-The weights are the user's: ``python -m experiments.convert_resnet resnet18.pth out.safetensors``
-turns a torchvision state dict into the ``.safetensors`` file read here (nothing downloads).
+The weights are the user's:
+``python -m experiments.tools.convert_resnet resnet18.pth out.safetensors`` turns a torchvision
+state dict into the ``.safetensors`` file read here (nothing downloads).
 ``params`` keep torchvision's names, nested at the dots (``params["layer1"]["0"]["conv1"]``), with
 conv kernels in HWIO and batch norm as its frozen running statistics.
 """
@@ -60,7 +61,7 @@ def load(path) -> dict:
     if not path.is_file():
         raise FileNotFoundError(
             f"{path}: no such weights file; make one with "
-            "python -m experiments.convert_resnet resnet18.pth resnet18.safetensors"
+            "python -m experiments.tools.convert_resnet resnet18.pth resnet18.safetensors"
         )
     return from_state_dict(load_file(str(path)))
 

@@ -1,19 +1,20 @@
 """Rollout collection: where the policy acts on the envs, one rollout of T steps per update.
 
-Place in the data flow: envs -> **acting** -> rollout buffer -> ``ppo.update``. The trainer asks
-for one rollout per update, ``collect(state, update)``, and gets the device batch back. Two
-layouts behind that one call (:func:`make`):
+Place in the data flow: envs -> **acting** (the agent's jitted step, through ``bridge``) ->
+the rollout's storage -> ``ppo.update``. The trainer asks for one rollout per update,
+``collect(state, update)``, and gets the device batch back. Two layouts behind that one call
+(:func:`make`):
 
-- :class:`HostActing` (``actors=0``, the default, and the layout of every committed run): one
-  jitted ``policy_step`` per env step here, on all N frames, then one vector-env step, whose
-  ViZDoom engines the env threads step at once. Acting and stepping take turns.
+- :class:`HostActing` (``actors=0``, the default): one jitted ``policy_step`` per env step
+  here, on all N frames, then one vector-env step, whose ViZDoom engines the env threads step
+  at once. Acting and stepping take turns.
 - :class:`ActorActing` (``actors=W``): the layout of Sample Factory's rollout workers. W
   processes, each pinned to its share of the CPUs with its N/W envs and a JAX of its own (whose
   thread pool has that share), act and step their envs for the whole rollout; the trainer only
-  updates and sends the new params. On this project's 2-core VMs neither CPU then waits for the
-  other (``results/README.md``, issue 11). PPO is the same, but not the floats: XLA's products
-  on N/W frames round differently from the same rows of N frames. So a run depends on W (it is
-  compared on resume) and does not reproduce an ``actors=0`` run bit for bit.
+  updates and sends the new params. On 2-core machines neither CPU then waits for the other.
+  PPO is the same, but not the floats: XLA's products on N/W frames round differently from the
+  same rows of N frames. So a run depends on W (it is compared on resume) and does not
+  reproduce an ``actors=0`` run bit for bit.
 
 In both, step s of the run acts with a key from ``fold_in(k_act, s)`` (actor w: from
 ``fold_in(fold_in(k_act, w), s)``), and the env seeds are those given, so a run is bit-identical
@@ -29,9 +30,9 @@ import warnings
 from typing import NamedTuple
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
+from vrbfn_jax import agent as A
 from vrbfn_jax import bridge, ppo
 from vrbfn_jax.envs import vector
 from vrbfn_jax.envs.vector import VectorEnv
@@ -59,16 +60,16 @@ class HostActing:
 
     Args:
       venv: the :class:`~vrbfn_jax.envs.vector.VectorEnv` stepped.
-      policy_step, value_of, inputs: the agent's, as in :class:`~vrbfn_jax.train.Agent`.
+      acting: the agent's jitted steps (:class:`~vrbfn_jax.agent.Acting`).
       fixed: the frozen extractor's params.
       k_act: the acting key.
       rollout_steps: T.
     """
 
-    def __init__(self, venv, policy_step, value_of, inputs, fixed, k_act, rollout_steps):
-        self.venv, self.policy_step, self.value_of = venv, policy_step, value_of
+    def __init__(self, venv, acting: A.Acting, fixed, k_act, rollout_steps):
+        self.venv, self.acting = venv, acting
         self.fixed, self.k_act, self.t_len = fixed, k_act, rollout_steps
-        self.buf = bridge.RolloutBuffer(rollout_steps, venv.num_envs, inputs.shape, inputs.dtype)
+        self.buf = bridge.RolloutBuffer(rollout_steps, venv.num_envs, acting.inputs, acting.actions)
         self.obs = venv.reset()
 
     @property
@@ -82,32 +83,26 @@ class HostActing:
         self.obs = self.venv.reset(seed=seed, env_seeds=env_seeds)
 
     def collect(self, state: ppo.TrainState, update: int) -> Collected:
-        policy_step, value_of = self.policy_step, self.value_of
-        fixed, buf, obs = self.fixed, self.buf, self.obs
+        acting, fixed, buf, obs = self.acting, self.fixed, self.buf, self.obs
         state = ppo.for_acting(state)
         t_sim = t_act = 0.0
         episodes = []
+        buf.start()
         for t in range(self.t_len):
-            step = update * self.t_len + t
+            step = np.int32(update * self.t_len + t)
             t0 = time.perf_counter()
-            # The frames go in as numpy, moved by the jitted call itself: a transfer of their
-            # own would be one more JAX call per step, and the first JAX call after the engines
-            # ran costs about 0.1 ms here (cold caches). One host transfer for the four
-            # outputs, not four synchronising ones.
-            action, logp, value, feats = jax.device_get(
-                policy_step(state, fixed, obs, self.k_act, np.int32(step))
-            )
+            action = buf.act(acting.policy_step, state, fixed, obs, self.k_act, step, t=t)
             t1 = time.perf_counter()
             obs, reward, term, trunc, info = self.venv.step(action)
             t2 = time.perf_counter()
-            buf.add(t, feats, action, logp, value, reward, term, trunc)
+            buf.add(t, reward, term, trunc)
             if trunc.any():
-                buf.final_values[t] = np.asarray(value_of(state, fixed, info["final_obs"]))
+                buf.final(acting.value_of, state, fixed, info["final_obs"], t=t)
             episodes += [ep for _, ep in info["episodes"]]
             t_act += t1 - t0 + (time.perf_counter() - t2)
             t_sim += t2 - t1
         self.obs = obs
-        batch = buf.finish(np.asarray(value_of(state, fixed, obs)))
+        batch = buf.finish(acting.value_of, state, fixed, obs)
         return Collected(batch, episodes, t_act, t_sim)
 
     def close(self) -> None:
@@ -122,7 +117,7 @@ class _Died(Exception):
     """An actor process that stopped answering."""
 
 
-def _actor(conn, cfg, w, seeds, fixed, key_data, cpus):
+def _actor(conn, plan, w, seeds, fixed, key_data, cpus):
     """Actor process w: its envs (``seeds``) and its JAX, on ``cpus``, acting as
     :class:`HostActing` does. Per ``collect`` message, one rollout: ``(host batch, episodes,
     warnings, simulator rebuilds, time_sim_s)``."""
@@ -133,19 +128,13 @@ def _actor(conn, cfg, w, seeds, fixed, key_data, cpus):
     jax.config.update("jax_platforms", "cpu")
     acting = None
     try:
-        from vrbfn_jax import config as C
-        from vrbfn_jax.train import acting_steps
-
         # Stepped in order on this process's CPUs: threads would only contend here.
         venv = VectorEnv(
-            cfg.env, len(seeds), env_kwargs=C.env_kwargs(cfg), threads=False, env_seeds=seeds
+            plan.cfg.env, len(seeds), env_kwargs=plan.env_kwargs, threads=False, env_seeds=seeds
         )
-        space = venv.single_observation_space.shape, venv.single_action_space
-        inputs, policy_step, value_of = acting_steps(cfg, fixed, *space)
+        steps = A.acting_of(plan, fixed)
         k_act = jax.random.fold_in(jax.random.wrap_key_data(key_data), w)
-        acting = HostActing(
-            venv, policy_step, value_of, inputs, jax.device_put(fixed), k_act, cfg.rollout_steps
-        )
+        acting = HostActing(venv, steps, bridge.to_device(fixed), k_act, plan.cfg.rollout_steps)
         conn.send(("ok", None))
         while True:
             cmd, arg = conn.recv()
@@ -160,10 +149,11 @@ def _actor(conn, cfg, w, seeds, fixed, key_data, cpus):
             with warnings.catch_warnings(record=True) as caught:
                 warnings.simplefilter("always")  # the trainer shows them, once each
                 # The params once per rollout, not at every step.
-                got = acting.collect(jax.device_put(state), update)
+                got = acting.collect(bridge.to_device(state), update)
             said = [str(m.message) for m in caught]
             rebuilt = acting.restarts - restarts
-            out = (jax.device_get(got.batch), got.episodes, said, rebuilt, got.time_sim_s)
+            # The actor's part of the rollout in one message.
+            out = (bridge.to_host(got.batch), got.episodes, said, rebuilt, got.time_sim_s)
             conn.send(("ok", out))
     except (EOFError, BrokenPipeError, KeyboardInterrupt):
         pass  # the trainer is gone: close the simulators rather than orphan them
@@ -180,8 +170,8 @@ class ActorActing:
     its own share of the envs.
 
     Args:
-      cfg: the run's :class:`~vrbfn_jax.config.TrainConfig`; each actor builds its acting
-        functions from it.
+      plan: the run's :class:`~vrbfn_jax.config.Plan`; each actor builds its acting functions
+        from it.
       fixed: the frozen extractor's params.
       k_act: the acting key; actor w acts with ``fold_in(k_act, w)``.
       seed: the env seed spec of the first reset, derived as in ``VectorEnv``.
@@ -192,10 +182,11 @@ class ActorActing:
     warning. A simulator that dies inside an actor is rebuilt there, as in the vector env.
     """
 
-    def __init__(self, cfg, fixed, k_act, seed, actors: int):
-        self.cfg, self.w = cfg, actors
+    def __init__(self, plan, fixed, k_act, seed, actors: int):
+        cfg = plan.cfg
+        self.plan, self.w = plan, actors
         self.n, self.t_len, self.per = cfg.num_envs, cfg.rollout_steps, cfg.num_envs // actors
-        self.fixed = jax.device_get(fixed)
+        self.fixed = bridge.to_host(fixed)
         self.key_data = np.asarray(jax.random.key_data(k_act))
         self.restarts = 0
         self._ctx = mp.get_context("forkserver")
@@ -221,7 +212,7 @@ class ActorActing:
 
     def _start(self, w, seeds):
         parent, child = self._ctx.Pipe()
-        args = (child, self.cfg, w, seeds, self.fixed, self.key_data, self._cpus[w])
+        args = (child, self.plan, w, seeds, self.fixed, self.key_data, self._cpus[w])
         proc = self._ctx.Process(target=_actor, args=args, daemon=True)
         proc.start()
         child.close()
@@ -263,7 +254,7 @@ class ActorActing:
 
     def collect(self, state: ppo.TrainState, update: int) -> Collected:
         t0 = time.perf_counter()
-        host_state = jax.device_get(ppo.for_acting(state))
+        host_state = bridge.to_host(ppo.for_acting(state))
         for w in range(self.w):
             self._send(w, ("collect", (host_state, update)))
         batches, episodes, t_sims = [], [], []
@@ -282,7 +273,7 @@ class ActorActing:
             for m in said:
                 warnings.warn(f"actor {w}: {m}", stacklevel=2)
         # Each actor's envs are a contiguous block of the run's: their columns, in order.
-        batch = jax.tree.map(lambda *parts: jnp.concatenate(parts, axis=1), *batches)
+        batch = bridge.join(batches)
         t_sim = float(np.mean(t_sims))
         return Collected(batch, episodes, time.perf_counter() - t0 - t_sim, t_sim)
 
@@ -296,21 +287,18 @@ class ActorActing:
             vector.stop(self._procs[w])
 
 
-def make(cfg, agent, fixed, k_act, seed) -> HostActing | ActorActing:
-    """The run's acting layout: in this process (``cfg.actors == 0``) or in actor processes.
+def make(plan, acting: A.Acting, fixed, k_act, seed) -> HostActing | ActorActing:
+    """The run's acting layout: in this process (``actors == 0``) or in actor processes.
     ``seed`` is the env seed spec of the first reset."""
+    cfg = plan.cfg
     if cfg.actors:
-        return ActorActing(cfg, fixed, k_act, seed, cfg.actors)
-    from vrbfn_jax import config as C
-
+        return ActorActing(plan, fixed, k_act, seed, cfg.actors)
     venv = VectorEnv(
         cfg.env,
         cfg.num_envs,
-        C.num_workers(cfg),
+        plan.num_workers,
         seed=seed,
-        env_kwargs=C.env_kwargs(cfg),
+        env_kwargs=plan.env_kwargs,
         pin=cfg.pin_cpus,
     )
-    return HostActing(
-        venv, agent.policy_step, agent.value_of, agent.inputs, fixed, k_act, cfg.rollout_steps
-    )
+    return HostActing(venv, acting, fixed, k_act, cfg.rollout_steps)

@@ -134,6 +134,13 @@ def read_config(path: Path) -> dict | None:
     return read_record(path)["config"] if (path / "config.json").exists() else None
 
 
+def compare(path: Path, current: dict) -> list[str] | None:
+    """How the config saved in ``path`` differs from ``current`` (dotted field names, see
+    ``config.differences``); None where nothing is saved. Unreadable: :class:`RunIOError`."""
+    saved = read_config(path)
+    return None if saved is None else C.differences(saved, current)
+
+
 def read_json(f: Path) -> dict | None:
     """A result file (eval.json, ...), or None if absent; unreadable: :class:`RunIOError`."""
     return _read_json(f) if f.exists() else None
@@ -255,6 +262,19 @@ class CheckpointError(RuntimeError):
     """No checkpoint of a run can be read."""
 
 
+def _fit(raw, like):
+    """``raw`` (nested dicts and lists, by name and index) in the structure and dtypes of
+    ``like``: each of ``like``'s leaves is looked up along its own path."""
+
+    def find(path, leaf):
+        node = raw
+        for k in path:
+            node = node[getattr(k, "name", getattr(k, "key", getattr(k, "idx", None)))]
+        return np.asarray(node, dtype=leaf.dtype).reshape(leaf.shape)
+
+    return jax.tree_util.tree_map_with_path(find, like)
+
+
 class Checkpoints:
     """Orbax checkpoints of a pytree (the trainer's ``{"state", "fixed", "key"}``) plus JSON
     counters, by update. A typed PRNG ``key`` entry is stored as its raw data."""
@@ -296,22 +316,36 @@ class Checkpoints:
         for tmp in self.dir.glob("*.orbax-checkpoint-tmp*"):
             shutil.rmtree(tmp, ignore_errors=True)
 
-    def restore(self, update: int, like) -> tuple[dict, dict]:
+    def restore(self, update: int, like, upgrade=None) -> tuple[dict, dict]:
+        """The tree of ``update`` in the structure of ``like``, and its counters. ``upgrade``, if
+        given, maps a checkpoint of an older layout (read as nested dicts and lists) to the
+        names of ``like``'s; it is tried only when the checkpoint does not fit ``like``."""
         if "key" in like:
             like = {**like, "key": jax.random.key_data(like["key"])}
         abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like)
-        out = self._mgr.restore(
-            update,
-            args=ocp.args.Composite(
-                state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()
-            ),
-        )
+        try:
+            out = self._mgr.restore(
+                update,
+                args=ocp.args.Composite(
+                    state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()
+                ),
+            )
+        except Exception:  # noqa: BLE001 - Orbax raises many kinds for a tree of another shape
+            if upgrade is None:
+                raise
+            out = self._mgr.restore(
+                update,
+                args=ocp.args.Composite(
+                    state=ocp.args.StandardRestore(), meta=ocp.args.JsonRestore()
+                ),
+            )
+            out = {"state": _fit(upgrade(out["state"]), like), "meta": out["meta"]}
         tree = dict(out["state"])
         if "key" in tree:
             tree["key"] = jax.random.wrap_key_data(np.asarray(tree["key"]))
         return tree, dict(out["meta"])
 
-    def restore_latest(self, like, log=print) -> tuple[int, dict, dict] | None:
+    def restore_latest(self, like, log=print, upgrade=None) -> tuple[int, dict, dict] | None:
         """``(update, tree, meta)`` of the newest readable checkpoint, or None if there is none.
 
         An unreadable one (a crash mid-write, a damaged disk) is named in a warning and the one
@@ -320,7 +354,7 @@ class Checkpoints:
         steps = sorted(self._mgr.all_steps(), reverse=True)
         for update in steps:
             try:
-                tree, meta = self.restore(update, like)
+                tree, meta = self.restore(update, like, upgrade)
             except Exception as err:  # noqa: BLE001 - Orbax raises many kinds for bad data
                 reason = str(err).strip().splitlines()[0][:160] if str(err).strip() else ""
                 log(

@@ -1,9 +1,11 @@
-"""The training host loop: a rollout (envs -> extract -> act -> buffer) -> PPO update, repeated.
+"""The training host loop: a rollout (envs -> the agent's step -> storage) -> PPO update, repeated.
 
-One call of :func:`train` runs (or resumes, or reports) one run directory. Per rollout,
-:mod:`vrbfn_jax.rollout` runs one jitted ``policy_step`` (extraction and acting together) and
-one vector-env step per env step, in this process or in actor processes (``cfg.actors``); then
-one jitted ``update`` runs here. Everything random derives from ``cfg.seed``:
+Place in the data flow: the top. One call of :func:`train` resolves the config once
+(``config.resolve``), builds the agent (``agent.build``) and runs (or resumes, or reports) one
+run directory: per update, one rollout from :mod:`vrbfn_jax.rollout` (in this process or in
+actor processes, ``cfg.actors``), one jitted ``update``, a metrics row, and a checkpoint every
+``checkpoint_every`` updates; then the test episodes (:mod:`vrbfn_jax.evaluate`). Everything
+random derives from ``cfg.seed``:
 
 - ``jax.random.key(seed)`` splits into the extractor's key, the heads' init key and the loop key;
   the loop key gives each env step's action key by ``fold_in(step)`` and each update's key by
@@ -16,8 +18,6 @@ one jitted ``update`` runs here. Everything random derives from ``cfg.seed``:
 
 from __future__ import annotations
 
-import dataclasses
-import os
 import signal
 import sys
 import time
@@ -26,13 +26,11 @@ from pathlib import Path
 from typing import NamedTuple
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
+from vrbfn_jax import agent as A
+from vrbfn_jax import bridge, evaluate, lock, ppo, record, rollout, rundir
 from vrbfn_jax import config as C
-from vrbfn_jax import evaluate, lock, methods, ppo, record, rollout, rundir
-from vrbfn_jax import networks as nets
-from vrbfn_jax.envs.vector import VectorEnv
 
 
 class Outcome(NamedTuple):
@@ -65,134 +63,9 @@ class _Interrupt:
             signal.signal(signal.SIGINT, self._previous)
 
 
-class Agent(NamedTuple):
-    """One run's agent, built from its config: the method, the learner and their jitted steps.
-
-    Attributes:
-      method: the :class:`~vrbfn_jax.methods.Method` (what the buffer holds, what trains).
-      learner: PPO's pure functions.
-      fixed: the frozen extractor's params (``{}`` for a trainable method).
-      state: the initial :class:`~vrbfn_jax.ppo.TrainState`.
-      key: the loop key (actions, updates, evaluation).
-      inputs: shape and dtype of what the buffer holds per env step (features or frames).
-      policy_step: ``(state, fixed, frames, key, step) -> (action, log_prob, value, inputs)``.
-      value_of: ``(state, fixed, frames) -> value``.
-      greedy_step: ``(state, fixed, frames) -> action``.
-      heads_input: ``(state, fixed, frames) -> f32[B, F]``, what the heads read (the studies).
-    """
-
-    method: methods.Method
-    learner: ppo.Learner
-    fixed: dict
-    state: ppo.TrainState
-    key: jax.Array
-    inputs: jax.ShapeDtypeStruct
-    policy_step: Callable
-    value_of: Callable
-    greedy_step: Callable
-    heads_input: Callable
-
-
-def agent_keys(seed: int) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """The extractor's, the heads' init and the loop key of PPO seed ``seed``."""
-    k_enc, k_init, k_loop = jax.random.split(jax.random.key(seed), 3)
-    return k_enc, k_init, k_loop
-
-
-def _learner(cfg: C.TrainConfig, method: methods.Method, action_space) -> ppo.Learner:
-    spec = nets.ActionSpec.of(action_space)
-    return ppo.make_learner(
-        cfg.ppo, spec, C.num_updates(cfg), trunk=method.trunk, aux_coef=method.aux_coef
-    )
-
-
-def _acting(method: methods.Method, learner: ppo.Learner) -> tuple[Callable, Callable]:
-    """The jitted ``policy_step`` and ``value_of`` of :class:`Agent`."""
-
-    @jax.jit
-    def policy_step(state, fixed, frames, key, step):
-        x = method.features(fixed, frames)
-        action, log_prob, value = learner.act(state, x, jax.random.fold_in(key, step))
-        return action, log_prob, value, x
-
-    @jax.jit
-    def value_of(state, fixed, frames):
-        return learner.value(state, method.features(fixed, frames))
-
-    return policy_step, value_of
-
-
-def acting_steps(cfg: C.TrainConfig, fixed, obs_shape, action_space):
-    """What an actor process needs to act (``rollout.ActorActing``): ``(inputs, policy_step,
-    value_of)`` as in :class:`Agent`, without initialising the heads or the extractor."""
-    method = methods.make_method(cfg)
-    policy_step, value_of = _acting(method, _learner(cfg, method, action_space))
-    return methods.input_spec(method, fixed, obs_shape), policy_step, value_of
-
-
-def build_agent(cfg: C.TrainConfig, obs_shape, action_space) -> Agent:
-    method = methods.make_method(cfg)
-    learner = _learner(cfg, method, action_space)
-    k_enc, k_init, k_loop = agent_keys(cfg.seed)
-    fixed = method.init(k_enc, obs_shape)
-    inputs = methods.input_spec(method, fixed, obs_shape)
-    state = learner.init(k_init, inputs.shape, inputs.dtype)
-    policy_step, value_of = _acting(method, learner)
-
-    @jax.jit
-    def greedy_step(state, fixed, frames):
-        return learner.act_greedy(state, method.features(fixed, frames))
-
-    @jax.jit
-    def heads_input(state, fixed, frames):
-        return learner.embed(state, method.features(fixed, frames))
-
-    return Agent(
-        method,
-        learner,
-        fixed,
-        state,
-        k_loop,
-        inputs,
-        policy_step,
-        value_of,
-        greedy_step,
-        heads_input,
-    )
-
-
-def trainable_params(state: ppo.TrainState) -> dict[str, int]:
-    """Trainable parameter counts: actor, critic and trunk (the trained encoder, if any)."""
-    return {
-        "actor": nets.param_count(state.actor_params),
-        "critic": nets.param_count(state.critic_params),
-        "trunk": nets.param_count(state.trunk_params),
-    }
-
-
-def _inject_fault(update: int, acting=None) -> None:
-    """Fault injection for the tests, after update N: ``VRBFN_FAULT=kill@N`` (SIGKILL to the
-    trainer), ``sigint@N`` (SIGINT to the trainer), ``groupint@N`` (SIGINT to its whole process
-    group, as a terminal's Ctrl-C), ``simkill@N`` (SIGKILL to one ViZDoom simulator) or
-    ``actorkill@N`` (SIGKILL to actor 0, with ``actors``)."""
-    spec = os.environ.get("VRBFN_FAULT")
-    if not spec:
-        return
-    kind, at = spec.split("@")
-    if int(at) != update:
-        return
-    if kind == "actorkill":
-        os.kill(acting.pids[0], signal.SIGKILL)
-    elif kind == "simkill":
-        import psutil  # a dev dependency, needed only here
-
-        sims = [p for p in psutil.Process().children(recursive=True) if "vizdoom" in p.name()]
-        sims[0].kill()
-        psutil.wait_procs(sims[:1], timeout=5)
-    elif kind == "groupint":
-        os.killpg(os.getpgrp(), signal.SIGINT)
-    else:
-        os.kill(os.getpid(), signal.SIGKILL if kind == "kill" else signal.SIGINT)
+# Called after each update as ``hook(update, acting)`` (``acting``: the rollout layout): for tools
+# that watch a run from inside, and for the tests, which inject their faults here.
+AFTER_UPDATE: list[Callable] = []
 
 
 def _env_seed(cfg: C.TrainConfig, update: int) -> list[int]:
@@ -232,72 +105,6 @@ def _plot_curve(path: Path, rows: list[dict], cfg: C.TrainConfig) -> None:
     plt.close(fig)
 
 
-def _format_eval(ev: dict) -> str:
-    n, r = ev["native_return"], ev["return"]
-    text = (
-        f"{ev['episodes']} {ev['policy']} episodes: native return {n['mean']:.3f} +- "
-        f"{n['std']:.3f}, paper return {r['mean']:.3f} +- {r['std']:.3f}, "
-        f"length {ev['length']['mean']:.1f}"
-    )
-    if "success_rate" in ev:
-        o = ev["outcome"]
-        text += f", success {ev['success_rate']:.1%} (outcome {o['mean']:.2f} +- {o['std']:.2f})"
-    return text
-
-
-def _test_episodes(cfg: C.TrainConfig, policy, env_kwargs: dict | None = None) -> dict:
-    """EVAL_EPISODES test episodes of ``policy(frames, t) -> actions``: eval.json's summary."""
-    t0 = time.perf_counter()
-    episodes = evaluate.run_episodes(
-        policy,
-        cfg.env,
-        cfg.seed,
-        cfg.eval_episodes,
-        cfg.num_envs,
-        C.num_workers(cfg),
-        C.env_kwargs(cfg) if env_kwargs is None else env_kwargs,
-        pin=cfg.pin_cpus,
-    )
-    return {
-        "policy": cfg.eval_policy,
-        "seeds": f"SeedSequence([{cfg.seed}, {evaluate.EVAL_BRANCH}]) (training: [seed, 0, u])",
-        **evaluate.summarise(episodes, with_success=cfg.env in ("loc", "reach")),
-        "wall_s": round(time.perf_counter() - t0, 1),
-    }
-
-
-def run_eval(
-    cfg: C.TrainConfig, agent: Agent, state, fixed, key, see=None, env_kwargs=None
-) -> dict:
-    """Test episodes with the trained policy (greedy or sampled, as ``cfg.eval_policy``).
-
-    ``see(frames uint8[N, H, W, C], t) -> uint8[N, H, W, C]``, if given, is what the agent sees
-    instead of each frame (the studies' corrupted observations); ``env_kwargs``, if given,
-    replace the run's (the studies' other renderings). Training's envs are the default."""
-    k_eval = jax.random.fold_in(key, 2)
-    # As in training's acting loop (rollout.HostActing): numpy frames straight into the call,
-    # and the state that acting reads, which is also the one training's policy_step compiled for.
-    state = ppo.for_acting(state)
-    if cfg.eval_policy == "greedy":
-        act = lambda frames, t: agent.greedy_step(state, fixed, frames)
-    else:
-        act = lambda frames, t: agent.policy_step(state, fixed, frames, k_eval, jnp.int32(t))[0]
-    policy = act if see is None else (lambda frames, t: act(see(frames, t), t))
-    return _test_episodes(cfg, policy, env_kwargs)
-
-
-def random_policy(action_space, seed: int):
-    """Uniform random actions over ``action_space``, from their own seed branch:
-    ``policy(frames[N, ...], t) -> actions[N]``."""
-    import gymnasium as gym
-
-    rng = np.random.default_rng(np.random.SeedSequence([seed, evaluate.EVAL_BRANCH, 1]))
-    if isinstance(action_space, gym.spaces.Discrete):
-        return lambda frames, t: rng.integers(0, action_space.n, len(frames))
-    low, high = action_space.low, action_space.high
-    return lambda frames, t: rng.uniform(low, high, (len(frames), *low.shape)).astype(low.dtype)
-
-
 def _finish(path: Path, ev: dict | None, log, stamp: record.Stamp, **more) -> Outcome:
     """eval.json (the test episodes, and ``more`` such as the training's wall time)."""
     record.write_json(path / "eval.json", {**(ev or {"episodes": 0}), **more}, stamp)
@@ -309,12 +116,11 @@ def _refuse_other_config(cfg: C.TrainConfig, path: Path) -> list[str]:
     """The fields where ``path``'s saved run differs from ``cfg`` (none: no run there, or the
     same). A difference without ``--overwrite`` is refused in one line."""
     try:
-        saved = rundir.read_config(path)
+        diffs = rundir.compare(path, C.to_dict(cfg)) or []
     except rundir.RunIOError:
         if not cfg.overwrite:
             raise
         return ["config.json: unreadable"]
-    diffs = [] if saved is None else C.differences(saved, C.to_dict(cfg))
     if diffs and not cfg.overwrite:
         raise C.ConfigError(
             f"{path} holds a run with a different config ({'; '.join(diffs)}); "
@@ -328,7 +134,7 @@ MADE = ("record", "train_wall_s")
 
 
 def read_eval(path: Path, name: str = "eval.json") -> dict | None:
-    """An evaluation's summary of its test episodes (as :func:`run_eval` returns it, without
+    """An evaluation's summary of its test episodes (as ``evaluate.run_eval`` returns it, without
     its record), or None if ``path`` has no such file."""
     data = rundir.read_json(path / name)
     return None if data is None else {k: v for k, v in data.items() if k not in MADE}
@@ -372,43 +178,25 @@ def _train(cfg: C.TrainConfig, path: Path, stamp: record.Stamp, log, progress) -
     elif (ev := read_eval(path)) is not None:
         log(f"{path} is already trained and evaluated; not retraining.")
         if ev.get("episodes"):
-            log(f"eval: {_format_eval(ev)}")
+            log(f"eval: {evaluate.format_eval(ev)}")
         return Outcome("already_done", path, ev)
 
-    env_kwargs = C.env_kwargs(cfg)
-    probe = VectorEnv(cfg.env, 1, 0, seed=0, env_kwargs=env_kwargs)
-    obs_space, act_space = probe.single_observation_space, probe.single_action_space
-    probe.close()
+    plan = C.resolve(cfg)
     if cfg.method == "auto":
         from vrbfn_jax import pretrain
 
         # Before the run directory exists: a refused cache leaves nothing behind.
-        pretrain.ensure(cfg, log=log, progress=progress)
+        pretrain.ensure(plan, log=log, progress=progress)
     rundir.write_config(path, cfg, stamp)
     if cfg.method == "random":
-        ev = None
-        if cfg.eval_episodes:
-            log(f"{cfg.env} / random: {cfg.eval_episodes} episodes of uniform random actions ...")
-            ev = _test_episodes(
-                dataclasses.replace(cfg, eval_policy="uniform"), random_policy(act_space, cfg.seed)
-            )
-            log(f"eval: {_format_eval(ev)}")
-        return _finish(path, ev, log, stamp)
+        return _finish(path, _random_episodes(plan, log), log, stamp)
 
-    agent = build_agent(cfg, obs_space.shape, act_space)
-    counts = trainable_params(agent.state)
-    trunk = f" + encoder {counts['trunk']:,}" if counts["trunk"] else ""
-    log(
-        f"{cfg.env} / {cfg.method} / seed {cfg.seed}: heads' input {agent.inputs.shape} "
-        f"{agent.inputs.dtype}; trainable params: actor {counts['actor']:,} + critic "
-        f"{counts['critic']:,}{trunk} = {sum(counts.values()):,} "
-        f"(paper, {cfg.method}: {methods.PAPER_PARAMS[cfg.method]})"
-    )
-
+    agent = A.build(plan)
+    _log_agent(plan, agent, log)
     ckpt = rundir.Checkpoints(path)
     resume = Resume(0, agent.state, agent.fixed, agent.key, {"episodes": 0, "restarts": 0})
     found = ckpt.restore_latest(
-        {"state": agent.state, "fixed": agent.fixed, "key": agent.key}, log=log
+        {"state": agent.state, "fixed": agent.fixed, "key": agent.key}, log, _upgrade
     )
     if found is not None:
         _, tree, meta = found
@@ -419,8 +207,8 @@ def _train(cfg: C.TrainConfig, path: Path, stamp: record.Stamp, log, progress) -
         )
 
     status, state = "finished", resume.state
-    if resume.update < C.num_updates(cfg):
-        status, state = _loop(cfg, agent, resume, ckpt, path, log, progress)
+    if resume.update < plan.num_updates:
+        status, state = _loop(plan, agent, resume, ckpt, path, log, progress)
     ckpt.close()
     if status != "finished":
         return Outcome(status, path, None)
@@ -430,22 +218,52 @@ def _train(cfg: C.TrainConfig, path: Path, stamp: record.Stamp, log, progress) -
     ev = None
     if cfg.eval_episodes:
         log(f"evaluating: {cfg.eval_episodes} episodes, {cfg.eval_policy} policy ...")
-        ev = run_eval(cfg, agent, state, resume.fixed, resume.key)
-        log(f"eval: {_format_eval(ev)}")
-    return _finish(path, ev, log, stamp, train_wall_s=round(_train_wall(rows, cfg), 1))
+        ev = evaluate.run_eval(plan, agent.acting, state, resume.fixed, resume.key)
+        log(f"eval: {evaluate.format_eval(ev)}")
+    return _finish(path, ev, log, stamp, train_wall_s=round(_train_wall(rows, plan), 1))
 
 
-def _train_wall(rows: list[dict], cfg: C.TrainConfig) -> float:
+def _random_episodes(plan: C.Plan, log) -> dict | None:
+    """METHOD=random: the test episodes of uniform random actions (no training)."""
+    cfg = plan.cfg
+    if not cfg.eval_episodes:
+        return None
+    log(f"{cfg.env} / random: {cfg.eval_episodes} episodes of uniform random actions ...")
+    policy = evaluate.random_policy(plan.action_space, cfg.seed)
+    ev = evaluate.test_episodes(plan, policy, "uniform")
+    log(f"eval: {evaluate.format_eval(ev)}")
+    return ev
+
+
+def _log_agent(plan: C.Plan, agent: A.Agent, log) -> None:
+    cfg, inputs = plan.cfg, agent.acting.inputs
+    counts = A.trainable_params(agent.state)
+    trunk = f" + encoder {counts['trunk']:,}" if counts["trunk"] else ""
+    log(
+        f"{cfg.env} / {cfg.method} / seed {cfg.seed}: heads' input {inputs.shape} "
+        f"{inputs.dtype}; trainable params: actor {counts['actor']:,} + critic "
+        f"{counts['critic']:,}{trunk} = {sum(counts.values()):,} "
+        f"(paper, {cfg.method}: {A.PAPER_PARAMS[cfg.method]})"
+    )
+
+
+def _upgrade(raw: dict) -> dict:
+    """A checkpoint of an older layout, in this one's names (``Checkpoints.restore``)."""
+    return {**raw, "state": ppo.upgrade_layout(raw["state"])}
+
+
+def _train_wall(rows: list[dict], plan: C.Plan) -> float:
     """The training time of every update in metrics.csv, over all the sessions that made it."""
-    batch = cfg.num_envs * cfg.rollout_steps
+    batch = plan.batch_steps
     return sum(batch / float(r["steps_per_s"]) for r in rows if float(r["steps_per_s"] or 0) > 0)
 
 
 class Trained(NamedTuple):
-    """A fully trained run, restored: its agent and the last checkpoint's contents."""
+    """A fully trained run, restored: its plan, agent and the last checkpoint's contents."""
 
     path: Path
-    agent: Agent
+    plan: C.Plan
+    agent: A.Agent
     state: ppo.TrainState
     fixed: dict
     key: jax.Array
@@ -459,29 +277,27 @@ def hold_trained(cfg: C.TrainConfig, log=print):
 def load_trained(cfg: C.TrainConfig) -> Trained:
     """The fully trained run of ``cfg`` from its last checkpoint; a missing, different or
     unfinished run is a ConfigError."""
-    cfg = C.validate(cfg)
+    plan = C.resolve(cfg)
+    cfg = plan.cfg
     path = rundir.run_path(cfg)
-    saved = rundir.read_config(path)
-    if saved is None:
+    diffs = rundir.compare(path, C.to_dict(cfg))
+    if diffs is None:
         raise C.ConfigError(f"no run in {path}; train it first with experiments.train")
-    diffs = C.differences(saved, C.to_dict(cfg))
     if diffs:
         raise C.ConfigError(f"{path} holds a different config ({'; '.join(diffs)})")
     if cfg.method == "random":
         raise C.ConfigError("METHOD=random has no trained agent to evaluate or study")
-    probe = VectorEnv(cfg.env, 1, 0, env_kwargs=C.env_kwargs(cfg))
-    agent = build_agent(cfg, probe.single_observation_space.shape, probe.single_action_space)
-    probe.close()
+    agent = A.build(plan)
     ckpt = rundir.Checkpoints(path)
     try:
         latest = ckpt.latest()
-        if latest != C.num_updates(cfg):
+        if latest != plan.num_updates:
             raise C.ConfigError(f"{path} is not fully trained (last checkpoint: {latest})")
         like = {"state": agent.state, "fixed": agent.fixed, "key": agent.key}
-        tree, _ = ckpt.restore(latest, like)
+        tree, _ = ckpt.restore(latest, like, _upgrade)
     finally:
         ckpt.close()
-    return Trained(path, agent, tree["state"], tree["fixed"], tree["key"])
+    return Trained(path, plan, agent, tree["state"], tree["fixed"], tree["key"])
 
 
 def reevaluate(cfg: C.TrainConfig, log=print) -> tuple[Path, dict]:
@@ -492,9 +308,9 @@ def reevaluate(cfg: C.TrainConfig, log=print) -> tuple[Path, dict]:
         run = load_trained(cfg)
         path = run.path
         log(f"evaluating {path}: {cfg.eval_episodes} episodes, {cfg.eval_policy} policy ...")
-        ev = run_eval(cfg, run.agent, run.state, run.fixed, run.key)
+        ev = evaluate.run_eval(run.plan, run.agent.acting, run.state, run.fixed, run.key)
         out = record.write_json(path / f"eval_{cfg.eval_policy}.json", ev, stamp)
-    log(f"eval: {_format_eval(ev)}\nwrote {out}")
+    log(f"eval: {evaluate.format_eval(ev)}\nwrote {out}")
     return out, ev
 
 
@@ -508,59 +324,96 @@ class Resume(NamedTuple):
     meta: dict
 
 
+class _Progress:
+    """A tqdm bar on a terminal (or when asked), else a log line every 5 % of the updates."""
+
+    def __init__(self, plan: C.Plan, start: int, progress: bool | None, log):
+        self.total, self.batch, self.log = plan.num_updates, plan.batch_steps, log
+        self.every = max(1, self.total // 20)
+        self.bar = None
+        if sys.stderr.isatty() if progress is None else progress:
+            from tqdm import tqdm
+
+            self.bar = tqdm(
+                total=self.total * self.batch,
+                initial=start * self.batch,
+                unit="step",
+                unit_scale=True,
+                dynamic_ncols=True,
+            )
+
+    def show(self, row: dict) -> None:
+        done = row["update"]
+        if self.bar is not None:
+            self.bar.update(self.batch)
+            self.bar.set_postfix(
+                ret=f"{row['return_mean']:.3f}",
+                native=f"{row['native_return_mean']:.1f}",
+                refresh=False,
+            )
+        elif done % self.every == 0 or done == self.total:
+            self.log(
+                f"update {done}/{self.total}  steps {row['env_steps']:,}  "
+                f"return {row['return_mean']:.3f}  native {row['native_return_mean']:.2f}  "
+                f"{row['steps_per_s']:.0f} steps/s  restarts {row['restarts']}"
+            )
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _row(done: int, state, got: rollout.Collected, metrics: dict, times: dict, counts: dict):
+    """metrics.csv's row of update ``done``."""
+    eps = got.episodes
+    return {
+        "update": done,
+        "env_steps": int(state.env_steps),
+        "episodes": counts["episodes"],
+        "return_mean": _mean([ep["return"] for ep in eps]),
+        "native_return_mean": _mean([ep["native_return"] for ep in eps]),
+        "length_mean": _mean([ep["length"] for ep in eps]),
+        **{k: float(v) for k, v in metrics.items()},
+        "steps_per_s": times["batch"] / times["wall"],
+        "time_sim_s": got.time_sim_s,
+        "time_act_s": got.time_act_s,
+        "time_learn_s": times["learn"],
+        "restarts": counts["restarts"],
+    }
+
+
 def _loop(
-    cfg, agent: Agent, resume: Resume, ckpt: rundir.Checkpoints, path: Path, log, progress
+    plan: C.Plan,
+    agent: A.Agent,
+    resume: Resume,
+    ckpt: rundir.Checkpoints,
+    path: Path,
+    log,
+    progress,
 ) -> tuple[str, ppo.TrainState]:
     """Updates from ``resume.update`` to the last. Returns the run's status and final state."""
-    learner, fixed, k_loop = agent.learner, resume.fixed, resume.key
-    state, start, meta = resume.state, resume.update, resume.meta
-    total = C.num_updates(cfg)
-    batch_steps = cfg.num_envs * cfg.rollout_steps
-    n, t_len = cfg.num_envs, cfg.rollout_steps
+    cfg, total = plan.cfg, plan.num_updates
+    state, fixed, k_loop, start = resume.state, resume.fixed, resume.key, resume.update
     k_act, k_upd = jax.random.fold_in(k_loop, 0), jax.random.fold_in(k_loop, 1)
-    episodes_total = int(meta["episodes"])
-    restarts_before = int(meta["restarts"])
+    restarts_before = int(resume.meta["restarts"])
+    counts = {"episodes": int(resume.meta["episodes"]), "restarts": restarts_before}
     metrics_log = rundir.MetricsLog(path, start)
-    use_bar = sys.stderr.isatty() if progress is None else progress
-    bar = None
-    if use_bar:
-        from tqdm import tqdm
-
-        bar = tqdm(
-            total=total * batch_steps,
-            initial=start * batch_steps,
-            unit="step",
-            unit_scale=True,
-            dynamic_ncols=True,
-        )
-    log_every = max(1, total // 20)
-
+    shown = _Progress(plan, start, progress, log)
     acting = None
-    status = "finished"
 
     def save(update):
-        ckpt.save(
-            update,
-            {"state": state, "fixed": fixed, "key": k_loop},
-            {
-                "update": update,
-                "episodes": episodes_total,
-                "restarts": restarts_before + acting.restarts,
-            },
-        )
+        meta = {"update": update, "episodes": counts["episodes"], "restarts": counts["restarts"]}
+        ckpt.save(update, {"state": state, "fixed": fixed, "key": k_loop}, meta)
 
     try:
         with _Interrupt() as interrupt:
-            acting = rollout.make(cfg, agent, fixed, k_act, _env_seed(cfg, start))
+            acting = rollout.make(plan, agent.acting, fixed, k_act, _env_seed(cfg, start))
             for u in range(start, total):
                 t_row = time.perf_counter()
                 got = acting.collect(state, u)
-                rets = [ep["return"] for ep in got.episodes]
-                natives = [ep["native_return"] for ep in got.episodes]
-                lengths = [ep["length"] for ep in got.episodes]
                 t0 = time.perf_counter()
-                new_state, m = learner.update(state, got.batch, jax.random.fold_in(k_upd, u))
-                m = jax.device_get(m)
+                new_state, m = agent.learner.update(state, got.batch, jax.random.fold_in(k_upd, u))
+                m = bridge.to_host(m)
                 t_learn = time.perf_counter() - t0
                 if m["nonfinite"]:
                     log(
@@ -568,43 +421,19 @@ def _loop(
                         f"checkpoint (update {ckpt.latest()}) is kept in {ckpt.dir}."
                     )
                     return "nonfinite", state
-                state = new_state
-                episodes_total += len(rets)
-                done = u + 1
-                wall = time.perf_counter() - t_row
-                row = {
-                    "update": done,
-                    "env_steps": int(state.env_steps),
-                    "episodes": episodes_total,
-                    "return_mean": _mean(rets),
-                    "native_return_mean": _mean(natives),
-                    "length_mean": _mean(lengths),
-                    **{k: float(v) for k, v in m.items()},
-                    "steps_per_s": n * t_len / wall,
-                    "time_sim_s": got.time_sim_s,
-                    "time_act_s": got.time_act_s,
-                    "time_learn_s": t_learn,
-                    "restarts": restarts_before + acting.restarts,
-                }
+                state, done = new_state, u + 1
+                counts["episodes"] += len(got.episodes)
+                counts["restarts"] = restarts_before + acting.restarts
+                times = {"batch": plan.batch_steps, "wall": time.perf_counter() - t_row}
+                row = _row(done, state, got, m, {**times, "learn": t_learn}, counts)
                 metrics_log.write(row)
-                if bar is not None:
-                    bar.update(n * t_len)
-                    bar.set_postfix(
-                        ret=f"{row['return_mean']:.3f}",
-                        native=f"{row['native_return_mean']:.1f}",
-                        refresh=False,
-                    )
-                elif done % log_every == 0 or done == total:
-                    log(
-                        f"update {done}/{total}  steps {row['env_steps']:,}  "
-                        f"return {row['return_mean']:.3f}  native {row['native_return_mean']:.2f}  "
-                        f"{row['steps_per_s']:.0f} steps/s  restarts {row['restarts']}"
-                    )
+                shown.show(row)
                 if done % cfg.checkpoint_every == 0 or done == total:
                     save(done)
                     if done < total:
                         acting.reset(_env_seed(cfg, done))
-                _inject_fault(done, acting)
+                for hook in AFTER_UPDATE:
+                    hook(done, acting)
                 if interrupt.requested and done < total:
                     if ckpt.latest() != done:
                         save(done)
@@ -614,9 +443,8 @@ def _loop(
                     )
                     return "interrupted", state
     finally:
-        if bar is not None:
-            bar.close()
+        shown.close()
         metrics_log.close()
         if acting is not None:
             acting.close()
-    return status, state
+    return "finished", state

@@ -6,6 +6,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import gymnasium as gym
 
 ENV_IDS = {
@@ -55,3 +57,18 @@ def short_name(name: str) -> str:
 def make(name: str, **kwargs) -> gym.Env:
     """``gymnasium.make`` by short name or id, e.g. ``make("hgs", obs_size=128)``."""
     return gym.make(env_id(name), **kwargs)
+
+
+def spaces(name: str, env_kwargs: dict | None = None) -> tuple[gym.Space, gym.Space]:
+    """``(observation space, action space)`` of one env of ``name`` made with ``env_kwargs``.
+    It builds one env and closes it, at most once per process for the same arguments."""
+    return _spaces(short_name(name), tuple(sorted((env_kwargs or {}).items())))
+
+
+@functools.cache
+def _spaces(name: str, kwargs: tuple) -> tuple[gym.Space, gym.Space]:
+    env = make(name, **dict(kwargs))
+    try:
+        return env.observation_space, env.action_space
+    finally:
+        env.close()

@@ -91,7 +91,7 @@ class _Block:
     engines to its CPU. ViZDoom runs each game in an engine process and waits for it without the
     GIL, so the groups run at once. Pinning is for speed: on this project's 2-core VMs a step
     handed to an engine on the other CPU waits on a cross-CPU wake-up, and 8 engines stepped from
-    8 unpinned threads ran at a third of the bare engine (``results/README.md``, issue 11).
+    8 unpinned threads ran at a third of the bare engine (``results/README.md``).
     ``pin=False`` gives that unpinned mode (one thread per env), for benchmarks; ``VectorEnv``
     turns ``pin`` off where the OS cannot pin. Results depend on
     neither: each env is stepped by one thread, in order.
@@ -274,7 +274,7 @@ class VectorEnv:
         (``envs.THREADED``), whose engines run outside the GIL. Results do not depend on it.
       pin: share the allowed CPUs out among the workers, or among the threads and their engines
         (see ``_Block``): faster on small machines. ``False`` leaves the scheduler to place them
-        (the mode before issue 11, kept for ``bench_envs``). Results do not depend on it.
+        (kept for ``bench.envs``, to time what pinning gives). Results do not depend on it.
 
     ``step(actions)`` returns ``(obs, reward, terminated, truncated, info)`` with ``obs``
     uint8[N, H, W, 3] (the next step's start frames), float32[N] rewards, bool[N] flags, and
@@ -305,10 +305,7 @@ class VectorEnv:
         self.num_envs, self.num_workers = num_envs, num_workers
         self.threads = envs.short_name(name) in envs.THREADED if threads is None else bool(threads)
         self.pin = bool(pin) and _CAN_PIN
-        probe = _make(name, self.kwargs)
-        self.single_observation_space = probe.observation_space
-        self.single_action_space = probe.action_space
-        probe.close()
+        self.single_observation_space, self.single_action_space = envs.spaces(name, self.kwargs)
         self.obs_shape = (num_envs, *self.single_observation_space.shape)
         self.seeds = _seeds(seed, env_seeds, num_envs)
         self.restarts = 0

@@ -4,14 +4,14 @@ The bare loop (ViZDoom's engine with the env's settings, ``doom.new_game``, and 
 in the same number of processes, no resize) is the physical limit of this machine; it is timed
 in the same run.
 ViZDoom envs are also timed in-process (``num_workers=0``, stepped from threads), as the trainer
-runs them: with the threads and their engines pinned to the CPUs (the default) and unpinned (the
-mode before issue 11), alternated.
+runs them: with the threads and their engines pinned to the CPUs (the default) and unpinned,
+alternated: what pinning gives.
 The PyBullet envs are timed with the layered renderer (``fast_render``, the default) and with
 the physics client drawn directly, alternated in the same run, and one env's step is split into
 rendering and the rest.
 Writes ``results/bench_envs.json``.
 
-    python -m experiments.bench_envs [--steps 4000] [--bullet-steps 8000] [--envs 8] [--workers 2]
+    python -m experiments.bench.envs [--steps 4000] [--bullet-steps 8000] [--envs 8] [--workers 2]
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ import time
 
 import numpy as np
 
-from experiments._bench import RESULTS, write_result
+from experiments.bench.common import RESULTS, write_result
 from vrbfn_jax import envs
 from vrbfn_jax.envs.doom import SCENARIOS, TIME_LIMIT_TICS, new_game
 from vrbfn_jax.envs.vector import VectorEnv
@@ -270,7 +270,7 @@ def main(argv=None):
             f" and the rest {r['full_other_ms']:.2f} -> {r['fast_other_ms']:.2f}"
         )
     print(f"  wrote {side_by_side(RESULTS / 'bullet_fast_render.png')}")
-    path = write_result("bench_envs", figures, "python -m experiments.bench_envs")
+    path = write_result("bench_envs", figures, "python -m experiments.bench.envs")
     print(f"  wrote {path}")
     return figures
 

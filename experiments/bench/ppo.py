@@ -4,7 +4,7 @@ Baseline, timed in the same run: forward and backward passes of both heads over 
 samples, ``epochs`` times, with no optimiser, shuffling or GAE (the bare FLOPs of an update).
 Also runs the CartPole-v1 learning check. Writes ``results/bench_ppo.json``.
 
-    python -m experiments.bench_ppo [--envs 8] [--steps 128] [--features 1002]
+    python -m experiments.bench.ppo [--envs 8] [--steps 128] [--features 1002]
 """
 
 from __future__ import annotations
@@ -15,8 +15,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import cartpole
-from experiments._bench import time_call, time_interleaved, write_result
+from experiments.bench.common import time_call, time_interleaved, write_result
+from experiments.tools import cartpole
 from vrbfn_jax import ppo
 from vrbfn_jax.networks import ActionSpec
 
@@ -63,7 +63,7 @@ def main(argv: list[str] | None = None) -> dict:
     times = time_interleaved(
         {
             "update": lambda: learner.update(state, batch, key),
-            "bare": lambda: bare(state.actor_params, state.critic_params, obs_flat),
+            "bare": lambda: bare(state.params.actor, state.params.critic, obs_flat),
         },
         reps=args.reps,
     )
@@ -108,7 +108,7 @@ def main(argv: list[str] | None = None) -> dict:
             f"  CartPole-v1: mean >= 195 first at {cp['steps_to_195']} steps, final "
             f"{cp['final_mean_return']:.1f}, {cp['wall_s']:.1f} s for 150k steps"
         )
-    path = write_result("bench_ppo", figures, "python -m experiments.bench_ppo")
+    path = write_result("bench_ppo", figures, "python -m experiments.bench.ppo")
     print(f"  wrote {path}")
     return figures
 

@@ -1,6 +1,6 @@
 """Gives the results made before ``vrbfn_jax.record`` existed a record, from what is known.
 
-    python -m experiments.backfill_records [--root results] [--check]
+    python -m experiments.tools.backfill_records [--root results] [--check]
 
 A JSON result without a ``"record"`` gets one built from what it and its run directory hold: a
 run's ``config.json`` gives the ``python -m experiments.train`` command that repeats it (every

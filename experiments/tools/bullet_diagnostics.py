@@ -11,7 +11,7 @@ For loc and reach, over episodes on env seeds of their own (not training's, not 
 
 Writes ``results/bullet_diagnostics.json``.
 
-    python -m experiments.bullet_diagnostics [--episodes 100] [--oracle-episodes 20]
+    python -m experiments.tools.bullet_diagnostics [--episodes 100] [--oracle-episodes 20]
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ import argparse
 import numpy as np
 import pybullet as pb
 
-from experiments._bench import write_result
+from experiments.bench.common import write_result
 from vrbfn_jax import envs
 
 SEED_BASE = 10_000  # env seeds of this script only
@@ -112,7 +112,7 @@ def main(argv=None):
     path = write_result(
         "bullet_diagnostics",
         figures,
-        f"python -m experiments.bullet_diagnostics --episodes {args.episodes} "
+        f"python -m experiments.tools.bullet_diagnostics --episodes {args.episodes} "
         f"--oracle-episodes {args.oracle_episodes}",
     )
     print(f"  wrote {path}")

@@ -11,7 +11,7 @@ import jax
 
 from vrbfn_jax import record
 
-RESULTS = Path(__file__).resolve().parent.parent / "results"
+RESULTS = Path(__file__).resolve().parents[2] / "results"
 
 
 def time_call(fn: Callable[[], object], *, reps: int = 10, warmup: int = 2) -> float:

@@ -3,7 +3,7 @@
 A plain host loop over a gymnasium vector env, the same shape as the training loop's:
 jitted ``act`` per step, numpy buffers, one jitted ``update`` per rollout.
 
-    python -m experiments.cartpole [--steps 150000] [--seed 0]
+    python -m experiments.tools.cartpole [--steps 150000] [--seed 0]
 """
 
 from __future__ import annotations

@@ -6,7 +6,7 @@ is timed beside it, against a GEMM of its own FLOP count (its padded share of H*
 acting batches of training (``--acting-batches``), on all cores and on one core (a child process
 pinned to one CPU, as an actor is). Writes ``results/bench_extract.json``.
 
-    python -m experiments.bench_extract [--batch 256] [--ref-batch 16] [--tile 8]
+    python -m experiments.bench.extract [--batch 256] [--ref-batch 16] [--tile 8]
 """
 
 from __future__ import annotations
@@ -16,12 +16,13 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments._bench import time_call, time_interleaved, write_result
+from experiments.bench.common import time_call, time_interleaved, write_result
 from vrbfn_jax import extract as E
 
 
@@ -47,10 +48,10 @@ def _acting(batches, hw, fields, tile, reps) -> dict:
 
 def _one_core(args) -> dict:
     """:func:`_acting` in a child process pinned to one CPU before its JAX starts."""
-    cmd = [sys.executable, "-m", "experiments.bench_extract", "--one-core-child"]
+    cmd = [sys.executable, "-m", "experiments.bench.extract", "--one-core-child"]
     cmd += ["--size", str(args.size), "--fields", str(args.fields), "--tile", str(args.tile)]
     cmd += ["--acting-batches", *map(str, args.acting_batches), "--reps", str(args.reps * 10)]
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    root = str(Path(__file__).resolve().parents[2])
     out = subprocess.run(cmd, capture_output=True, text=True, check=True, cwd=root)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
@@ -155,7 +156,7 @@ def main(argv: list[str] | None = None) -> dict:
         for bb, r in per.items():
             d = acting[where][bb]["extract"]
             print(f"  acting batch {bb:>3}, {where:<9}: dense {d:>8.0f} frames/s, tiled x{r:.2f}")
-    path = write_result("bench_extract", figures, "python -m experiments.bench_extract")
+    path = write_result("bench_extract", figures, "python -m experiments.bench.extract")
     print(f"  wrote {path}")
     return figures
 

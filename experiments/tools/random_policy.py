@@ -3,7 +3,7 @@
 Episodes run through the vector env with uniformly random actions; the first ``--episodes``
 that finish are kept. Writes ``results/random_<env>.json``.
 
-    python -m experiments.random_policy --env hgs [--episodes 100] [--seed 0]
+    python -m experiments.tools.random_policy --env hgs [--episodes 100] [--seed 0]
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import tempfile
 
 import numpy as np
 
-from experiments._bench import write_result
+from experiments.bench.common import write_result
 from vrbfn_jax.envs.vector import VectorEnv
 
 
@@ -41,7 +41,7 @@ def main(argv=None):
         vals = np.array([ep[key] for ep in stats], np.float64)
         summary[key] = {"mean": round(float(vals.mean()), 4), "std": round(float(vals.std()), 4)}
     figures = {"env": args.env, "episodes": len(stats), "seed": args.seed, **summary}
-    cmd = f"python -m experiments.random_policy --env {args.env} --episodes {args.episodes}"
+    cmd = f"python -m experiments.tools.random_policy --env {args.env} --episodes {args.episodes}"
     path = write_result(f"random_{args.env}", figures, cmd)
     n = summary["native_return"]
     print(

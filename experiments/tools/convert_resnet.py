@@ -1,7 +1,7 @@
 """Convert a torchvision ``resnet18`` state dict (``.pth``) into the ``.safetensors`` file that
 ``METHOD=resnet`` and ``vrbfn_jax.resnet.load`` read. Needs torch (``pip install torch``).
 
-    python -m experiments.convert_resnet resnet18-f37072fd.pth resnet18.safetensors
+    python -m experiments.tools.convert_resnet resnet18-f37072fd.pth resnet18.safetensors
 
 The ``.pth`` is torchvision's ImageNet checkpoint (``ResNet18_Weights.IMAGENET1K_V1``), fetched
 where you have internet, or any ``torchvision.models.resnet18().state_dict()`` saved with

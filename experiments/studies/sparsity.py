@@ -1,11 +1,12 @@
 """Sparsity and pruning of a trained run (paper, section 7, Table 5), without retraining it.
 
-    python -m experiments.study_sparsity --env hgs --seed 0 [--method vrbfn] [--eval-episodes 1000]
+    python -m experiments.studies.sparsity --env hgs --seed 0 [--method vrbfn] \\
+        [--eval-episodes 1000]
 
 Takes ``experiments.train``'s flags (they locate the run and must match its config), plus
 ``--frames`` and ``--taus`` after ``--``::
 
-    python -m experiments.study_sparsity --env hgs --seed 0 -- --frames 1000 --taus 0.01 0.1 0.2
+    python -m experiments.studies.sparsity --env hgs --seed 0 -- --frames 1000 --taus 0.01 0.1 0.2
 
 1. **Frames**: ``--frames`` frames from test-seed episodes (``SeedSequence([seed, 1, 3])``,
    never a training seed) with uniform random actions; on reach with the trained greedy
@@ -29,7 +30,8 @@ import time
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import _study as _study_cli
+from experiments.studies import common as _study_cli
+from vrbfn_jax import agent as A
 from vrbfn_jax import config as C
 from vrbfn_jax import evaluate
 from vrbfn_jax import train as T
@@ -46,15 +48,16 @@ def gather_frames(cfg: C.TrainConfig, run: T.Trained, n: int) -> np.ndarray:
     seq = [cfg.seed, evaluate.EVAL_BRANCH, FRAMES_BRANCH]
     rng = np.random.default_rng(seq)
     out = []
+    plan = run.plan
     with VectorEnv(
-        cfg.env, cfg.num_envs, C.num_workers(cfg), seed=seq, env_kwargs=C.env_kwargs(cfg)
+        cfg.env, cfg.num_envs, plan.num_workers, seed=seq, env_kwargs=plan.env_kwargs
     ) as v:
         obs = v.reset()
         space = v.single_action_space
         while sum(len(o) for o in out) < n:
             out.append(obs)
             if cfg.env == "reach":
-                actions = np.asarray(run.agent.greedy_step(run.state, run.fixed, jnp.asarray(obs)))
+                actions = np.asarray(run.agent.acting.greedy_step(run.state, run.fixed, obs))
             elif hasattr(space, "n"):
                 actions = rng.integers(0, space.n, len(obs))
             else:
@@ -65,7 +68,7 @@ def gather_frames(cfg: C.TrainConfig, run: T.Trained, n: int) -> np.ndarray:
 
 def heads_input(run: T.Trained, fixed: dict, frames: np.ndarray, batch: int = 200) -> np.ndarray:
     """``float32[n, F]``: what the heads read for each frame, with extractor params ``fixed``."""
-    step = run.agent.heads_input
+    step = run.agent.acting.heads_input
     chunks = [frames[i : i + batch] for i in range(0, len(frames), batch)]
     return np.concatenate([np.asarray(step(run.state, fixed, jnp.asarray(c))) for c in chunks])
 
@@ -87,14 +90,13 @@ def prune(state, dead: np.ndarray):
         inner["Dense_0"] = first
         return {**params, "params": inner}
 
-    return state.replace(
-        actor_params=cut(state.actor_params), critic_params=cut(state.critic_params)
-    )
+    p = state.params
+    return state.replace(params=p.replace(actor=cut(p.actor), critic=cut(p.critic)))
 
 
 def extractor(cfg: C.TrainConfig, run: T.Trained, seed: int, obs_shape) -> dict:
-    """The frozen extractor that ``build_agent`` draws for PPO seed ``seed``."""
-    return run.agent.method.init(T.agent_keys(seed)[0], obs_shape)
+    """The frozen extractor that ``agent.build`` draws for PPO seed ``seed``."""
+    return run.agent.method.init(A.keys(seed)[0], obs_shape)
 
 
 def study(cfg: C.TrainConfig, n_frames: int, taus, log=print) -> dict:
@@ -120,8 +122,9 @@ def study(cfg: C.TrainConfig, n_frames: int, taus, log=print) -> dict:
     for t in taus:
         dead = inactive(x, t)
         log(f"tau {t}: {dead.mean():.1%} of {dead.size} inputs inactive; testing the pruned agent")
-        ev = T.run_eval(cfg, run.agent, prune(run.state, dead), run.fixed, run.key)
-        log(f"  {T._format_eval(ev)}")
+        cut = prune(run.state, dead)
+        ev = evaluate.run_eval(run.plan, run.agent.acting, cut, run.fixed, run.key)
+        log(f"  {evaluate.format_eval(ev)}")
         pruned.append({"tau": t, "inactive": int(dead.sum()), "eval": ev})
     return {
         "frames": n_frames,

@@ -10,7 +10,7 @@ Speed does not depend on the values of frozen weights, so ``auto`` uses a tiny p
 (a few thousand frames, one epoch, outside the timed loop) and ``resnet`` random weights with
 torchvision's names and shapes: the same code paths as real runs, with none of their cost.
 
-    python -m experiments.bench_methods [--steps 51200] [--rounds 1] [--methods vrbfn cnn ...]
+    python -m experiments.bench.methods [--steps 51200] [--rounds 1] [--methods vrbfn cnn ...]
 """
 
 from __future__ import annotations
@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments._bench import write_result
-from experiments.bench_train import _combine, _run
+from experiments.bench.common import write_result
+from experiments.bench.train import _combine, _run
 from vrbfn_jax import config as C
 from vrbfn_jax import resnet
 
@@ -134,7 +134,7 @@ def main(argv=None):
             "steps": args.steps,
             "rounds": args.rounds,
             "num_envs": cfgs["vrbfn"].num_envs,
-            "num_workers": C.num_workers(cfgs["vrbfn"]),
+            "num_workers": C.resolve(cfgs["vrbfn"]).num_workers,
             "rollout_steps": cfgs["vrbfn"].rollout_steps,
             "weights": "auto: a 4096-frame, 1-epoch pretraining; resnet: random values "
             "(speed does not depend on them)",
@@ -144,7 +144,7 @@ def main(argv=None):
     path = write_result(
         "bench_methods",
         figures,
-        f"python -m experiments.bench_methods --steps {args.steps} --rounds {args.rounds} "
+        f"python -m experiments.bench.methods --steps {args.steps} --rounds {args.rounds} "
         f"--methods {' '.join(names)}",
     )
     print(f"  wrote {path}")

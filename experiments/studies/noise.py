@@ -1,7 +1,7 @@
 """Robustness to noisy observations (the paper mentions it, section 7, without a table): a trained
 run's test score against the level of Gaussian and of salt-and-pepper noise on its frames.
 
-    python -m experiments.study_noise --env hgs --seed 0 [--method M] [--eval-episodes 1000] \\
+    python -m experiments.studies.noise --env hgs --seed 0 [--method M] [--eval-episodes 1000] \\
         [-- --gaussian 0.02 0.05 0.1 0.2 --salt-pepper 0.01 0.05 0.1 0.2]
 
 Takes ``experiments.train``'s flags (they locate the run and must match its config). At each
@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments import _study as _study_cli
+from experiments.studies import common as _study_cli
 from vrbfn_jax import config as C
 from vrbfn_jax import evaluate
 from vrbfn_jax import train as T
@@ -53,8 +53,9 @@ NOISES = {"gaussian": gaussian, "salt_pepper": salt_pepper}
 
 def study(cfg: C.TrainConfig, levels: dict[str, tuple[float, ...]], log=print) -> dict:
     run = T.load_trained(cfg)
-    clean = T.run_eval(cfg, run.agent, run.state, run.fixed, run.key)
-    log(f"clean: {T._format_eval(clean)}")
+    acting = run.agent.acting
+    clean = evaluate.run_eval(run.plan, acting, run.state, run.fixed, run.key)
+    log(f"clean: {evaluate.format_eval(clean)}")
     curves = {}
     k = 0
     for kind, values in levels.items():
@@ -63,15 +64,15 @@ def study(cfg: C.TrainConfig, levels: dict[str, tuple[float, ...]], log=print) -
             k += 1
             rng = np.random.default_rng([cfg.seed, evaluate.EVAL_BRANCH, NOISE_BRANCH, k])
             fn = NOISES[kind]
-            ev = T.run_eval(
-                cfg,
-                run.agent,
+            ev = evaluate.run_eval(
+                run.plan,
+                acting,
                 run.state,
                 run.fixed,
                 run.key,
                 see=lambda frames, t, fn=fn, level=level, rng=rng: fn(frames, level, rng),
             )
-            log(f"{kind} {level}: {T._format_eval(ev)}")
+            log(f"{kind} {level}: {evaluate.format_eval(ev)}")
             curves[kind].append({"level": level, "eval": ev})
     _plot(run.path, curves, cfg)
     return {"episodes": cfg.eval_episodes, "policy": cfg.eval_policy, "curves": curves}

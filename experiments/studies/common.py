@@ -25,7 +25,7 @@ def main(
     lock. Exit status 0; 2 with one line for a bad flag, a missing or unfinished run (a
     ConfigError) or a run in use; 1 with one line for a file that cannot be read or written."""
     argv, debug = split_debug(sys.argv[1:] if argv is None else argv)
-    record.invoked(f"experiments.study_{name}", argv)
+    record.invoked(f"experiments.studies.{name}", argv)
     i = argv.index("--") if "--" in argv else len(argv)
     own = argparse.ArgumentParser(prog=f"study_{name} ... --", add_help=False, exit_on_error=False)
     flags(own)

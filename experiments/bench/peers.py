@@ -15,7 +15,7 @@ training), the two alternated ``--rounds`` times so that load from elsewhere fal
 the ratio is SB3's median over ours. Writes ``results/bench_peers.json``. SB3 and torch come
 from the ``peers`` extra, which only ``make bench-peers`` installs (never CI).
 
-    python -m experiments.bench_peers [--steps 200000] [--rounds 1]
+    python -m experiments.bench.peers [--steps 200000] [--rounds 1]
 """
 
 from __future__ import annotations
@@ -29,9 +29,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from experiments._bench import write_result
+from experiments.bench.common import write_result
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SB3_SETTINGS = {"n_envs": 8, "n_steps": 128, "n_epochs": 4, "batch_size": 256, "lr": 2.5e-4}
 
 
@@ -90,7 +90,7 @@ def commands(steps: int, runs: str) -> dict[str, list[str]]:
             *("--eval-episodes", "0", "--runs", runs, "--overwrite", "--actors", "2"),
             *("--vrbfn.tile", "8"),
         ],
-        "sb3": [py, "-m", "experiments.bench_peers", "--sb3", "--steps", str(steps)],
+        "sb3": [py, "-m", "experiments.bench.peers", "--sb3", "--steps", str(steps)],
     }
 
 
@@ -126,7 +126,7 @@ def main(argv=None) -> int:
         "ratio_sb3_to_ours_actors_tiled": round(med["sb3"] / med["ours_actors_tiled"], 2),
         "target_ratio": ">= 4",
     }
-    cmd = f"python -m experiments.bench_peers --steps {args.steps} --rounds {args.rounds}"
+    cmd = f"python -m experiments.bench.peers --steps {args.steps} --rounds {args.rounds}"
     path = write_result("bench_peers", figures, cmd)
     print(json.dumps(figures, indent=2))
     print(f"wrote {path}")

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments import stats, tables
+from experiments.reports import stats, tables
 
 # One colour per method in every figure (matplotlib's tab10, in the paper's order); a labelled
 # variant takes its method's colour, dashed.

@@ -1,7 +1,7 @@
 """Larger inputs without retraining (paper, section 7, Table 4): a trained vrbfn or resnet run
 tested on 128 x 128 and 256 x 256 frames.
 
-    python -m experiments.study_sizes --env hgs --seed 0 [--method vrbfn] [-- --sizes 128 256]
+    python -m experiments.studies.sizes --env hgs --seed 0 [--method vrbfn] [-- --sizes 128 256]
 
 Takes ``experiments.train``'s flags (they locate the run and must match its config). Only the
 extractors whose output does not depend on the frame size can take another: VRBFN, whose fields
@@ -16,18 +16,20 @@ from __future__ import annotations
 
 import sys
 
-from experiments import _study as _study_cli
+from experiments.studies import common as _study_cli
 from vrbfn_jax import config as C
-from vrbfn_jax import extract
+from vrbfn_jax import evaluate, extract
 from vrbfn_jax import train as T
+from vrbfn_jax.evaluate import format_eval
 
 SIZES = (128, 256)
 SIZE_FREE = ("vrbfn", "resnet")
 
 
-def render_for(cfg: C.TrainConfig, size: int) -> dict:
+def render_for(run: T.Trained, size: int) -> dict:
     """The env's kwargs for ``size`` x ``size`` frames from a render large enough for them."""
-    kwargs = {**C.env_kwargs(cfg), "obs_size": size}
+    cfg = run.plan.cfg
+    kwargs = {**run.plan.env_kwargs, "obs_size": size}
     if cfg.env in ("dtc", "hgs", "mwh"):
         kwargs["render_resolution"] = (
             "160x120" if size <= 64 else "320x240" if size <= 128 else "640x480"
@@ -52,11 +54,10 @@ def study(cfg: C.TrainConfig, sizes, log=print) -> dict:
     run = T.load_trained(cfg)
     out = []
     for size in (cfg.obs_size, *sizes):
-        kwargs = render_for(cfg, size) if size != cfg.obs_size else C.env_kwargs(cfg)
-        ev = T.run_eval(
-            cfg, run.agent, run.state, fixed_at(run, cfg.method, size), run.key, env_kwargs=kwargs
-        )
-        log(f"{size} x {size} ({kwargs.get('render_resolution', 'native')}): {T._format_eval(ev)}")
+        kwargs = render_for(run, size) if size != cfg.obs_size else run.plan.env_kwargs
+        plan, fixed = C.resolve(cfg, kwargs), fixed_at(run, cfg.method, size)
+        ev = evaluate.run_eval(plan, run.agent.acting, run.state, fixed, run.key)
+        log(f"{size} x {size} ({kwargs.get('render_resolution', 'native')}): {format_eval(ev)}")
         out.append({"size": size, "render": kwargs.get("render_resolution"), "eval": ev})
     return {"trained_size": cfg.obs_size, "episodes": cfg.eval_episodes, "sizes": out}
 

@@ -1,14 +1,14 @@
 """Benchmark of the whole training pipeline on hgs: end-to-end env-steps/s and where time goes.
 
 Runs ``vrbfn_jax.train`` for a fixed number of steps (no evaluation) in scratch run directories,
-in the trainer's default mode, with the env threads unpinned (``--no-pin-cpus``, the mode before
-issue 11), with 2 worker processes, acting in 2 actor processes (``--actors 2``), and (vrbfn)
-that with the tiled masks (``--vrbfn.tile 8``), alternated. From the metrics it
-reports simulation, acting (of which extraction, timed apart on the same batch size) and
-learning. The bare-engine throughput (a ``DoomGame`` loop with the same settings, one process
-per core) is measured in the same run as the baseline. Writes ``results/bench_train.json``.
+in the trainer's default mode, with the env threads unpinned (``--no-pin-cpus``), with 2 worker
+processes, acting in 2 actor processes (``--actors 2``), and (vrbfn) that with the tiled masks
+(``--vrbfn.tile 8``), alternated. From the metrics it reports simulation, acting (of which
+extraction, timed apart on the same batch size) and learning. The bare-engine throughput (a
+``DoomGame`` loop with the same settings, one process per core) is measured in the same run as
+the baseline. Writes ``results/bench_train.json``.
 
-    python -m experiments.bench_train [--steps 51200] [--rounds 2]
+    python -m experiments.bench.train [--steps 51200] [--rounds 2]
 """
 
 from __future__ import annotations
@@ -23,11 +23,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import bench_envs
-from experiments._bench import time_call, write_result
+from experiments.bench import envs as bench_envs
+from experiments.bench.common import time_call, write_result
 from vrbfn_jax import config as C
 from vrbfn_jax import rundir
-from vrbfn_jax.methods import make_method
+from vrbfn_jax.agent import make_method
 from vrbfn_jax.train import train
 
 # The bare-engine baseline: a DoomGame loop in one process per core.
@@ -130,13 +130,14 @@ def main(argv=None):
             "actors_tiled_time_share": split(r),
             "actors_tiled_ratio_to_bare_engine": round(sps_tiled / bare, 3),
         }
+    workers = C.resolve(cfg).num_workers
     figures = {
         "settings": {
             "env": cfg.env,
             "method": cfg.method,
             "steps": args.steps,
             "num_envs": cfg.num_envs,
-            "num_workers": C.num_workers(cfg),
+            "num_workers": workers,
             "rollout_steps": cfg.rollout_steps,
             "rounds": args.rounds,
         },
@@ -160,10 +161,10 @@ def main(argv=None):
         "ratio_to_bare_engine": round(sps / bare, 3),
         "actors_ratio_to_bare_engine": round(sps_actors / bare, 3),
         **tiled,
-        "target": "issue 11: ratio_to_bare_engine >= 0.30",
+        "target": "ratio_to_bare_engine >= 0.30",
     }
     print(
-        f"training pipeline on {cfg.env}, {cfg.num_envs} envs, {C.num_workers(cfg)} workers "
+        f"training pipeline on {cfg.env}, {cfg.num_envs} envs, {workers} workers "
         f"(0: stepped from threads in the trainer), {args.rounds} x {args.steps:,} steps"
     )
     print(f"  end to end        {sps:8.0f} env-steps/s")
@@ -192,7 +193,7 @@ def main(argv=None):
     path = write_result(
         "bench_train" if cfg.method == "vrbfn" else f"bench_train_{cfg.method}",
         figures,
-        f"python -m experiments.bench_train --method {cfg.method} --steps {args.steps} "
+        f"python -m experiments.bench.train --method {cfg.method} --steps {args.steps} "
         f"--rounds {args.rounds}",
     )
     print(f"  wrote {path}")

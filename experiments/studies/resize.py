@@ -1,7 +1,7 @@
 """Robustness to resizing (paper, section 7, Table 3): a trained ViZDoom run tested on frames
 rendered at 320 x 240 and rescaled to its input size, against the 160 x 120 it trained on.
 
-    python -m experiments.study_resize --env dtc --seed 0 [--method M] [--eval-episodes 1000] \\
+    python -m experiments.studies.resize --env dtc --seed 0 [--method M] [--eval-episodes 1000] \\
         [-- --frames 1000]
 
 Takes ``experiments.train``'s flags (they locate the run and must match its config).
@@ -23,8 +23,8 @@ import sys
 
 import numpy as np
 
-from experiments import _study as _study_cli
-from experiments.study_sparsity import heads_input
+from experiments.studies import common as _study_cli
+from experiments.studies.sparsity import heads_input
 from vrbfn_jax import config as C
 from vrbfn_jax import evaluate
 from vrbfn_jax import train as T
@@ -44,7 +44,7 @@ def paired_frames(cfg: C.TrainConfig, run: T.Trained, n: int) -> tuple[np.ndarra
 
     import vrbfn_jax.envs as envs
 
-    kwargs = C.env_kwargs(cfg)
+    kwargs = run.plan.env_kwargs
     pair = [envs.make(cfg.env, **kwargs, render_resolution=r).unwrapped for r in (TRAINED, LARGER)]
     seed = int(
         np.random.default_rng([cfg.seed, evaluate.EVAL_BRANCH, PAIRS_BRANCH]).integers(2**31)
@@ -56,7 +56,8 @@ def paired_frames(cfg: C.TrainConfig, run: T.Trained, n: int) -> tuple[np.ndarra
         while len(lo) < n:
             lo.append(obs[0])
             hi.append(obs[1])
-            action = int(np.asarray(run.agent.greedy_step(run.state, run.fixed, obs[0][None]))[0])
+            greedy = run.agent.acting.greedy_step(run.state, run.fixed, obs[0][None])
+            action = int(np.asarray(greedy)[0])
             steps = [e.step(action) for e in pair]
             state = [[e._game.get_game_variable(v) for v in vars_] for e in pair]
             if state[0] != state[1] or steps[0][1:4] != steps[1][1:4]:
@@ -76,9 +77,9 @@ def study(cfg: C.TrainConfig, n_frames: int, log=print) -> dict:
     run = T.load_trained(cfg)
     evals = {}
     for res in (TRAINED, LARGER):
-        kwargs = {**C.env_kwargs(cfg), "render_resolution": res}
-        evals[res] = T.run_eval(cfg, run.agent, run.state, run.fixed, run.key, env_kwargs=kwargs)
-        log(f"rendered at {res}: {T._format_eval(evals[res])}")
+        plan = C.resolve(cfg, {**run.plan.env_kwargs, "render_resolution": res})
+        evals[res] = evaluate.run_eval(plan, run.agent.acting, run.state, run.fixed, run.key)
+        log(f"rendered at {res}: {evaluate.format_eval(evals[res])}")
     lo, hi = paired_frames(cfg, run, n_frames)
     image_mse = float(np.mean((lo / 255.0 - hi / 255.0) ** 2))
     f_lo, f_hi = heads_input(run, run.fixed, lo), heads_input(run, run.fixed, hi)

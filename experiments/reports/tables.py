@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments import stats
+from experiments.reports import stats
 
 ENVS_T1 = ("dtc", "hgs", "mwh")
 ENVS_T2 = ("loc", "reach")

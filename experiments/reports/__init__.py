@@ -1,0 +1,2 @@
+"""What ``make tables`` builds from the run directories: the tables, their intervals and the
+figures (``experiments.aggregate`` is the command)."""
