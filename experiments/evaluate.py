@@ -11,8 +11,8 @@ from __future__ import annotations
 import sys
 
 from experiments.train import guard, parse, split_debug
+from vrbfn_jax import evaluate as E
 from vrbfn_jax import record
-from vrbfn_jax import train as T
 
 
 def main(argv=None) -> int:
@@ -20,7 +20,7 @@ def main(argv=None) -> int:
     record.invoked("experiments.evaluate", argv)
 
     def body() -> int:
-        T.reevaluate(parse(argv, description=__doc__), log=lambda m: print(m, flush=True))
+        E.reevaluate(parse(argv, description=__doc__), log=lambda m: print(m, flush=True))
         return 0
 
     return guard(body, debug)

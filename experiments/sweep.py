@@ -33,6 +33,7 @@ from typing import NamedTuple
 
 from experiments.train import parse
 from vrbfn_jax import config as C
+from vrbfn_jax import evaluate as E
 from vrbfn_jax import lock, record, rundir
 
 
@@ -128,7 +129,7 @@ def done_before(sweep: SweepConfig, cfg: C.TrainConfig) -> tuple[dict, dict | No
         return None
     if not _wants_sampled(sweep, cfg):
         return ev, None
-    sample = T.read_eval(rundir.run_path(cfg), "eval_sample.json")
+    sample = E.read_eval(rundir.run_path(cfg), "eval_sample.json")
     return None if sample is None else (ev, sample)
 
 
@@ -159,9 +160,9 @@ def run_cell(
         out = T.train(cfg, log=log, progress=False)
         ev_s = None
         if out.status in ("finished", "already_done") and _wants_sampled(sweep, cfg):
-            ev_s = T.read_eval(path, "eval_sample.json")
+            ev_s = E.read_eval(path, "eval_sample.json")
             if ev_s is None:
-                ev_s = T.reevaluate(dataclasses.replace(cfg, eval_policy="sample"), log=log)[1]
+                ev_s = E.reevaluate(dataclasses.replace(cfg, eval_policy="sample"), log=log)[1]
     finally:
         lock.release(held)
     wall = time.perf_counter() - t0

@@ -36,14 +36,14 @@ from IPython.display import Image, display
 from matplotlib import animation
 
 from experiments.train import parse
+from vrbfn_jax import evaluate
 from vrbfn_jax import extract as E
-from vrbfn_jax import train as T
 from vrbfn_jax.envs.vector import VectorEnv
 
 SMALL = os.environ.get("VRBFN_NOTEBOOK_SMALL", "0") == "1"
 ARGS = json.loads(os.environ.get("VRBFN_RUN_ARGS", '["--env", "hgs", "--seed", "0"]'))
 cfg = parse(ARGS)
-run = T.load_trained(cfg)  # one line naming the problem if there is no finished run there
+run = evaluate.load_trained(cfg)  # one line naming the problem if there is no finished run there
 print(run.path, "|", cfg.env, "/", cfg.method, "/ seed", cfg.seed)
 
 

@@ -15,6 +15,7 @@ from experiments.studies import sizes as SZ
 from experiments.studies import sparsity as SP
 from experiments.train import parse
 from tests.conftest import SMALL, quiet
+from vrbfn_jax import evaluate as E
 from vrbfn_jax import record
 from vrbfn_jax import train as T
 
@@ -55,7 +56,7 @@ def test_sparsity_study_on_a_trained_run(trained, capsys):
     assert not (out.path / ".lock").exists()  # the study's lock is gone with it
 
     # Pruning cuts exactly the dead inputs' rows from both heads.
-    run = T.load_trained(parse(args))
+    run = E.load_trained(parse(args))
     dead = np.zeros(1002, bool)
     dead[::3] = True
     pruned = SP.prune(run.state, dead)
@@ -119,7 +120,7 @@ def test_resize_study_pairs_the_same_states(trained):
 
 def test_paired_engines_that_part_are_caught(trained, monkeypatch):
     args, _ = trained
-    run = T.load_trained(parse(args))
+    run = E.load_trained(parse(args))
     import vrbfn_jax.envs.doom as doom
 
     calls = {"n": 0}
@@ -144,7 +145,7 @@ def test_sizes_study_recomputes_the_masks(trained):
     assert rec["sizes"][0]["eval"] | {"wall_s": 0} == out.eval | {"wall_s": 0}
     assert rec["sizes"][1]["render"] == "320x240" and rec["sizes"][1]["eval"]["episodes"] == 3
     # At the trained size the recomputed masks are the run's own.
-    run = T.load_trained(parse(args))
+    run = E.load_trained(parse(args))
     chex.assert_trees_all_equal(SZ.fixed_at(run, "vrbfn", 64), run.fixed)
     cnn_args = [a if a != "vrbfn" else "cnn" for a in args] + ["--method", "cnn"]
     assert SZ.main([*cnn_args, "--", "--sizes", "96"]) == 2

@@ -15,6 +15,7 @@ from experiments import train as cli
 from tests.conftest import SMALL, final_params, numbers, quiet, run_cli
 from vrbfn_jax import agent as A
 from vrbfn_jax import config as C
+from vrbfn_jax import evaluate as E
 from vrbfn_jax import ppo, rundir
 from vrbfn_jax import train as T
 
@@ -61,7 +62,7 @@ def test_smoke_run_writes_every_artefact(tmp_path):
     logs = []
     again = T.train(cfg, log=logs.append, progress=False)
     assert again.status == "already_done" and again.eval == out.eval
-    assert again.eval == {k: v for k, v in ev.items() if k not in T.MADE}  # the file, unmade
+    assert again.eval == {k: v for k, v in ev.items() if k not in E.MADE}  # the file, unmade
     assert any("not retraining" in m for m in logs)
 
     # Re-evaluation with the sampling policy, without retraining.
@@ -423,7 +424,7 @@ def test_a_checkpoint_of_the_layout_before_params_restores_into_this_one(tmp_pat
     like = {"state": agent.state, "fixed": agent.fixed, "key": agent.key}
     with pytest.raises(Exception):  # noqa: B017 - Orbax's own error for a tree of another shape
         ck.restore(3, like)
-    tree, meta = ck.restore(3, like, T._upgrade)
+    tree, meta = ck.restore(3, like, E.upgrade_checkpoint)
     ck.close()
     assert meta == {"update": 3}
     assert int(tree["state"].update_step) == 3 and int(tree["state"].env_steps) == 192

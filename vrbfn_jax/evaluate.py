@@ -3,18 +3,24 @@
 Place in the data flow: a trained agent's jitted steps (``agent.Acting``), or uniform random
 actions -> **test episodes** on their own envs -> the summary that ``eval.json`` holds. Each env
 runs a fixed quota of episodes, so that short episodes are not over-counted (taking the first k
-episodes to finish from N parallel envs would favour them).
+episodes to finish from N parallel envs would favour them). A finished run directory is
+restored from its last checkpoint here (:func:`load_trained`), for the studies and for
+:func:`reevaluate`; the host loop (``train``) evaluates the agent it has just trained.
 """
 
 from __future__ import annotations
 
 import time
+from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vrbfn_jax import ppo
+from vrbfn_jax import agent as A
+from vrbfn_jax import config as C
+from vrbfn_jax import lock, ppo, record, rundir
 from vrbfn_jax.envs.vector import VectorEnv
 
 # Training env seeds derive from SeedSequence([seed, 0, update]); evaluation's from this branch.
@@ -140,3 +146,80 @@ def format_eval(ev: dict) -> str:
         o = ev["outcome"]
         text += f", success {ev['success_rate']:.1%} (outcome {o['mean']:.2f} +- {o['std']:.2f})"
     return text
+
+
+# ----------------------------------------------------------------------------------------------
+# A trained run directory: restored from its last checkpoint, evaluated again
+
+
+def upgrade_checkpoint(raw: dict) -> dict:
+    """A run's checkpoint (``{"state", "fixed", "key"}``) of an older layout, in this one's
+    names (``rundir.Checkpoints.restore``)."""
+    return {**raw, "state": ppo.upgrade_layout(raw["state"])}
+
+
+# What eval.json holds beside the test episodes' summary: how it was made.
+MADE = ("record", "train_wall_s")
+
+
+def read_eval(path: Path, name: str = "eval.json") -> dict | None:
+    """An evaluation's summary of its test episodes (as :func:`run_eval` returns it, without
+    its record), or None if ``path`` has no such file."""
+    data = rundir.read_json(path / name)
+    return None if data is None else {k: v for k, v in data.items() if k not in MADE}
+
+
+class Trained(NamedTuple):
+    """A fully trained run, restored: its plan, agent and the last checkpoint's contents."""
+
+    path: Path
+    plan: C.Plan
+    agent: A.Agent
+    state: ppo.TrainState
+    fixed: dict
+    key: jax.Array
+
+
+def hold_trained(cfg: C.TrainConfig, log=print):
+    """The lock of ``cfg``'s run directory, for a command that evaluates or studies it."""
+    return lock.hold(rundir.run_path(C.validate(cfg)), cfg.break_lock, log)
+
+
+def load_trained(cfg: C.TrainConfig) -> Trained:
+    """The fully trained run of ``cfg`` from its last checkpoint; a missing, different or
+    unfinished run is a ConfigError."""
+    plan = C.resolve(cfg)
+    cfg = plan.cfg
+    path = rundir.run_path(cfg)
+    diffs = rundir.compare(path, C.to_dict(cfg))
+    if diffs is None:
+        raise C.ConfigError(f"no run in {path}; train it first with experiments.train")
+    if diffs:
+        raise C.ConfigError(f"{path} holds a different config ({'; '.join(diffs)})")
+    if cfg.method == "random":
+        raise C.ConfigError("METHOD=random has no trained agent to evaluate or study")
+    agent = A.build(plan)
+    ckpt = rundir.Checkpoints(path)
+    try:
+        latest = ckpt.latest()
+        if latest != plan.num_updates:
+            raise C.ConfigError(f"{path} is not fully trained (last checkpoint: {latest})")
+        like = {"state": agent.state, "fixed": agent.fixed, "key": agent.key}
+        tree, _ = ckpt.restore(latest, like, upgrade_checkpoint)
+    finally:
+        ckpt.close()
+    return Trained(path, plan, agent, tree["state"], tree["fixed"], tree["key"])
+
+
+def reevaluate(cfg: C.TrainConfig, log=print) -> tuple[Path, dict]:
+    """Test episodes of a fully trained run with ``cfg.eval_policy`` and ``cfg.eval_episodes``,
+    from its last checkpoint, written to ``eval_<policy>.json`` beside its ``eval.json``."""
+    stamp = record.begin()
+    with hold_trained(cfg, log):
+        run = load_trained(cfg)
+        path = run.path
+        log(f"evaluating {path}: {cfg.eval_episodes} episodes, {cfg.eval_policy} policy ...")
+        ev = run_eval(run.plan, run.agent.acting, run.state, run.fixed, run.key)
+        out = record.write_json(path / f"eval_{cfg.eval_policy}.json", ev, stamp)
+    log(f"eval: {format_eval(ev)}\nwrote {out}")
+    return out, ev

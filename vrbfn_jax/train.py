@@ -129,22 +129,11 @@ def _refuse_other_config(cfg: C.TrainConfig, path: Path) -> list[str]:
     return diffs
 
 
-# What eval.json holds beside the test episodes' summary: how it was made.
-MADE = ("record", "train_wall_s")
-
-
-def read_eval(path: Path, name: str = "eval.json") -> dict | None:
-    """An evaluation's summary of its test episodes (as ``evaluate.run_eval`` returns it, without
-    its record), or None if ``path`` has no such file."""
-    data = rundir.read_json(path / name)
-    return None if data is None else {k: v for k, v in data.items() if k not in MADE}
-
-
 def finished(cfg: C.TrainConfig) -> dict | None:
     """``cfg``'s eval.json if its run directory holds this config trained and evaluated, else
     None (nothing there yet, or a run to resume). A different config raises ConfigError."""
     path = rundir.run_path(cfg)
-    return None if _refuse_other_config(cfg, path) else read_eval(path)
+    return None if _refuse_other_config(cfg, path) else evaluate.read_eval(path)
 
 
 def train(cfg: C.TrainConfig, log=print, progress: bool | None = None) -> Outcome:
@@ -163,7 +152,7 @@ def train(cfg: C.TrainConfig, log=print, progress: bool | None = None) -> Outcom
 def _damaged(path: Path) -> bool:
     """Whether a file that a resume reads (eval.json, metrics.csv) cannot be read."""
     try:
-        read_eval(path)
+        evaluate.read_eval(path)
         if (path / "metrics.csv").exists():
             rundir.read_metrics(path)
     except rundir.RunIOError:
@@ -175,7 +164,7 @@ def _train(cfg: C.TrainConfig, path: Path, stamp: record.Stamp, log, progress) -
     if _refuse_other_config(cfg, path) or (cfg.overwrite and _damaged(path)):
         log(f"--overwrite: removing {path}")
         lock.clear(path)
-    elif (ev := read_eval(path)) is not None:
+    elif (ev := evaluate.read_eval(path)) is not None:
         log(f"{path} is already trained and evaluated; not retraining.")
         if ev.get("episodes"):
             log(f"eval: {evaluate.format_eval(ev)}")
@@ -195,9 +184,8 @@ def _train(cfg: C.TrainConfig, path: Path, stamp: record.Stamp, log, progress) -
     _log_agent(plan, agent, log)
     ckpt = rundir.Checkpoints(path)
     resume = Resume(0, agent.state, agent.fixed, agent.key, {"episodes": 0, "restarts": 0})
-    found = ckpt.restore_latest(
-        {"state": agent.state, "fixed": agent.fixed, "key": agent.key}, log, _upgrade
-    )
+    like = {"state": agent.state, "fixed": agent.fixed, "key": agent.key}
+    found = ckpt.restore_latest(like, log, evaluate.upgrade_checkpoint)
     if found is not None:
         _, tree, meta = found
         resume = Resume(int(meta["update"]), tree["state"], tree["fixed"], tree["key"], meta)
@@ -247,71 +235,10 @@ def _log_agent(plan: C.Plan, agent: A.Agent, log) -> None:
     )
 
 
-def _upgrade(raw: dict) -> dict:
-    """A checkpoint of an older layout, in this one's names (``Checkpoints.restore``)."""
-    return {**raw, "state": ppo.upgrade_layout(raw["state"])}
-
-
 def _train_wall(rows: list[dict], plan: C.Plan) -> float:
     """The training time of every update in metrics.csv, over all the sessions that made it."""
     batch = plan.batch_steps
     return sum(batch / float(r["steps_per_s"]) for r in rows if float(r["steps_per_s"] or 0) > 0)
-
-
-class Trained(NamedTuple):
-    """A fully trained run, restored: its plan, agent and the last checkpoint's contents."""
-
-    path: Path
-    plan: C.Plan
-    agent: A.Agent
-    state: ppo.TrainState
-    fixed: dict
-    key: jax.Array
-
-
-def hold_trained(cfg: C.TrainConfig, log=print):
-    """The lock of ``cfg``'s run directory, for a command that evaluates or studies it."""
-    return lock.hold(rundir.run_path(C.validate(cfg)), cfg.break_lock, log)
-
-
-def load_trained(cfg: C.TrainConfig) -> Trained:
-    """The fully trained run of ``cfg`` from its last checkpoint; a missing, different or
-    unfinished run is a ConfigError."""
-    plan = C.resolve(cfg)
-    cfg = plan.cfg
-    path = rundir.run_path(cfg)
-    diffs = rundir.compare(path, C.to_dict(cfg))
-    if diffs is None:
-        raise C.ConfigError(f"no run in {path}; train it first with experiments.train")
-    if diffs:
-        raise C.ConfigError(f"{path} holds a different config ({'; '.join(diffs)})")
-    if cfg.method == "random":
-        raise C.ConfigError("METHOD=random has no trained agent to evaluate or study")
-    agent = A.build(plan)
-    ckpt = rundir.Checkpoints(path)
-    try:
-        latest = ckpt.latest()
-        if latest != plan.num_updates:
-            raise C.ConfigError(f"{path} is not fully trained (last checkpoint: {latest})")
-        like = {"state": agent.state, "fixed": agent.fixed, "key": agent.key}
-        tree, _ = ckpt.restore(latest, like, _upgrade)
-    finally:
-        ckpt.close()
-    return Trained(path, plan, agent, tree["state"], tree["fixed"], tree["key"])
-
-
-def reevaluate(cfg: C.TrainConfig, log=print) -> tuple[Path, dict]:
-    """Test episodes of a fully trained run with ``cfg.eval_policy`` and ``cfg.eval_episodes``,
-    from its last checkpoint, written to ``eval_<policy>.json`` beside its ``eval.json``."""
-    stamp = record.begin()
-    with hold_trained(cfg, log):
-        run = load_trained(cfg)
-        path = run.path
-        log(f"evaluating {path}: {cfg.eval_episodes} episodes, {cfg.eval_policy} policy ...")
-        ev = evaluate.run_eval(run.plan, run.agent.acting, run.state, run.fixed, run.key)
-        out = record.write_json(path / f"eval_{cfg.eval_policy}.json", ev, stamp)
-    log(f"eval: {evaluate.format_eval(ev)}\nwrote {out}")
-    return out, ev
 
 
 class Resume(NamedTuple):

@@ -10,8 +10,8 @@ from collections.abc import Callable
 
 from experiments.train import guard, parse, split_debug
 from vrbfn_jax import config as C
+from vrbfn_jax import evaluate as E
 from vrbfn_jax import record, rundir
-from vrbfn_jax import train as T
 
 
 def main(
@@ -39,7 +39,7 @@ def main(
         # The code that runs, taken before a study of many minutes, not after it.
         stamp = record.begin()
         log = lambda m: print(m, flush=True)  # noqa: E731
-        with T.hold_trained(cfg, log):
+        with E.hold_trained(cfg, log):
             result = study(cfg, args, log)
             out = record.write_json(
                 rundir.run_path(cfg) / f"study_{name}.json", {"study": name, **result}, stamp

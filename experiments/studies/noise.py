@@ -25,7 +25,7 @@ import numpy as np
 from experiments.studies import common as _study_cli
 from vrbfn_jax import config as C
 from vrbfn_jax import evaluate
-from vrbfn_jax import train as T
+from vrbfn_jax import evaluate as E
 
 GAUSSIAN = (0.02, 0.05, 0.1, 0.2)
 SALT_PEPPER = (0.01, 0.05, 0.1, 0.2)
@@ -52,7 +52,7 @@ NOISES = {"gaussian": gaussian, "salt_pepper": salt_pepper}
 
 
 def study(cfg: C.TrainConfig, levels: dict[str, tuple[float, ...]], log=print) -> dict:
-    run = T.load_trained(cfg)
+    run = E.load_trained(cfg)
     acting = run.agent.acting
     clean = evaluate.run_eval(run.plan, acting, run.state, run.fixed, run.key)
     log(f"clean: {evaluate.format_eval(clean)}")

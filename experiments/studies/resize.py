@@ -27,7 +27,7 @@ from experiments.studies import common as _study_cli
 from experiments.studies.sparsity import heads_input
 from vrbfn_jax import config as C
 from vrbfn_jax import evaluate
-from vrbfn_jax import train as T
+from vrbfn_jax import evaluate as E
 
 TRAINED, LARGER = "160x120", "320x240"
 PAIRS_BRANCH = 5
@@ -38,7 +38,7 @@ class NotTheSameStates(RuntimeError):
     """The two engines parted: the pairs would not show the same game states."""
 
 
-def paired_frames(cfg: C.TrainConfig, run: T.Trained, n: int) -> tuple[np.ndarray, np.ndarray]:
+def paired_frames(cfg: C.TrainConfig, run: E.Trained, n: int) -> tuple[np.ndarray, np.ndarray]:
     """``(uint8[n, H, W, C] at 160 x 120, the same states at 320 x 240)``."""
     import vizdoom as vzd
 
@@ -74,7 +74,7 @@ def paired_frames(cfg: C.TrainConfig, run: T.Trained, n: int) -> tuple[np.ndarra
 def study(cfg: C.TrainConfig, n_frames: int, log=print) -> dict:
     if cfg.env not in ("dtc", "hgs", "mwh"):
         raise C.ConfigError("the resize study renders ViZDoom at two resolutions: dtc, hgs, mwh")
-    run = T.load_trained(cfg)
+    run = E.load_trained(cfg)
     evals = {}
     for res in (TRAINED, LARGER):
         plan = C.resolve(cfg, {**run.plan.env_kwargs, "render_resolution": res})

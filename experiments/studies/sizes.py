@@ -19,14 +19,14 @@ import sys
 from experiments.studies import common as _study_cli
 from vrbfn_jax import config as C
 from vrbfn_jax import evaluate, extract
-from vrbfn_jax import train as T
+from vrbfn_jax import evaluate as E
 from vrbfn_jax.evaluate import format_eval
 
 SIZES = (128, 256)
 SIZE_FREE = ("vrbfn", "resnet")
 
 
-def render_for(run: T.Trained, size: int) -> dict:
+def render_for(run: E.Trained, size: int) -> dict:
     """The env's kwargs for ``size`` x ``size`` frames from a render large enough for them."""
     cfg = run.plan.cfg
     kwargs = {**run.plan.env_kwargs, "obs_size": size}
@@ -37,7 +37,7 @@ def render_for(run: T.Trained, size: int) -> dict:
     return kwargs
 
 
-def fixed_at(run: T.Trained, method: str, size: int) -> dict:
+def fixed_at(run: E.Trained, method: str, size: int) -> dict:
     """The run's frozen extractor for ``size`` x ``size`` frames."""
     if method == "vrbfn":
         rbf = run.fixed["rbf"]
@@ -51,7 +51,7 @@ def study(cfg: C.TrainConfig, sizes, log=print) -> dict:
             f"larger inputs need an extractor whose output does not depend on the frame size "
             f"({', '.join(SIZE_FREE)}), not {cfg.method}"
         )
-    run = T.load_trained(cfg)
+    run = E.load_trained(cfg)
     out = []
     for size in (cfg.obs_size, *sizes):
         kwargs = render_for(run, size) if size != cfg.obs_size else run.plan.env_kwargs

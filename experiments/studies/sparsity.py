@@ -34,7 +34,7 @@ from experiments.studies import common as _study_cli
 from vrbfn_jax import agent as A
 from vrbfn_jax import config as C
 from vrbfn_jax import evaluate
-from vrbfn_jax import train as T
+from vrbfn_jax import evaluate as E
 from vrbfn_jax.envs.vector import VectorEnv
 
 TAUS = (0.01, 0.1, 0.2)
@@ -43,7 +43,7 @@ RANDOM_EXTRACTORS = ("vrbfn", "cnn_rdm")
 FRAMES_BRANCH = 3  # under the eval branch: SeedSequence([seed, 1, 3])
 
 
-def gather_frames(cfg: C.TrainConfig, run: T.Trained, n: int) -> np.ndarray:
+def gather_frames(cfg: C.TrainConfig, run: E.Trained, n: int) -> np.ndarray:
     """``uint8[n, H, W, C]``: frames of test-seed episodes, random actions (reach: greedy)."""
     seq = [cfg.seed, evaluate.EVAL_BRANCH, FRAMES_BRANCH]
     rng = np.random.default_rng(seq)
@@ -66,7 +66,7 @@ def gather_frames(cfg: C.TrainConfig, run: T.Trained, n: int) -> np.ndarray:
     return np.concatenate(out)[:n]
 
 
-def heads_input(run: T.Trained, fixed: dict, frames: np.ndarray, batch: int = 200) -> np.ndarray:
+def heads_input(run: E.Trained, fixed: dict, frames: np.ndarray, batch: int = 200) -> np.ndarray:
     """``float32[n, F]``: what the heads read for each frame, with extractor params ``fixed``."""
     step = run.agent.acting.heads_input
     chunks = [frames[i : i + batch] for i in range(0, len(frames), batch)]
@@ -94,13 +94,13 @@ def prune(state, dead: np.ndarray):
     return state.replace(params=p.replace(actor=cut(p.actor), critic=cut(p.critic)))
 
 
-def extractor(cfg: C.TrainConfig, run: T.Trained, seed: int, obs_shape) -> dict:
+def extractor(cfg: C.TrainConfig, run: E.Trained, seed: int, obs_shape) -> dict:
     """The frozen extractor that ``agent.build`` draws for PPO seed ``seed``."""
     return run.agent.method.init(A.keys(seed)[0], obs_shape)
 
 
 def study(cfg: C.TrainConfig, n_frames: int, taus, log=print) -> dict:
-    run = T.load_trained(cfg)
+    run = E.load_trained(cfg)
     t0 = time.perf_counter()
     log(f"{run.path}: {n_frames} frames ...")
     frames = gather_frames(cfg, run, n_frames)
