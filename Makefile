@@ -61,10 +61,10 @@ lab: $(VIZ)
 # The whole suite, on every core (CI and the README's command). test-fast leaves out the tests
 # marked slow (more than about 10 s each), for the edit loop.
 test: $(STAMP)
-	$(PY) -m pytest -q -n auto
+	$(PY) -m pytest -q -n auto --dist loadgroup
 
 test-fast: $(STAMP)
-	$(PY) -m pytest -q -n auto -m "not slow"
+	$(PY) -m pytest -q -n auto --dist loadgroup -m "not slow"
 
 exp: $(STAMP)
 	$(PY) -m experiments.train --env $(ENV) --seed $(SEED) --method $(METHOD) \

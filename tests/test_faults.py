@@ -165,6 +165,7 @@ def test_a_full_disk_during_the_evaluation_then_the_same_command_evaluates(
     assert json.loads((path / "eval.json").read_text())["episodes"] == 2
 
 
+@pytest.mark.xdist_group("ray")
 def test_a_sweep_cell_with_a_damaged_file_shows_that_line(tmp_path):
     cfg = S.SweepConfig(envs=("hgs",), seeds=(0,), steps=1024, runs=str(tmp_path), eval_episodes=2)
     (cell, train_cfg), *_ = S.plan(cfg, [])

@@ -35,6 +35,10 @@ from vrbfn_jax.record import begin
 
 ray = pytest.importorskip("ray")  # in the project's dependencies: this never skips under make
 
+# Every Ray cluster of the suite starts in one xdist worker, one after another: a head started
+# by `ray start` is where a plain ray.init() elsewhere on the machine would go.
+pytestmark = pytest.mark.xdist_group("ray")
+
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--num-envs", "2", "--num-workers", "0", "--rollout-steps", "32", "--checkpoint-every", "2"]
 

@@ -187,7 +187,7 @@ class ActorActing:
         self.plan, self.w = plan, actors
         self.n, self.t_len, self.per = cfg.num_envs, cfg.rollout_steps, cfg.num_envs // actors
         self.fixed = bridge.to_host(fixed)
-        self.key_data = np.asarray(jax.random.key_data(k_act))
+        self.key_data = bridge.to_host(jax.random.key_data(k_act))
         self.restarts = 0
         self._ctx = mp.get_context("forkserver")
         pin = cfg.pin_cpus and vector._CAN_PIN
