@@ -302,7 +302,7 @@ def test_sigkill_then_resume_is_bit_identical_per_method(tmp_path, method):
 def test_pretraining_lowers_heldout_loss_and_is_cached(tmp_path):
     cfg = _cfg(tmp_path, "auto", *TINY_AUTO)
     logs = []
-    path = pretrain.ensure(cfg, log=logs.append, progress=False)
+    path = pretrain.ensure(C.resolve(cfg), log=logs.append, progress=False)
     losses = json.loads((path / "losses.json").read_text())
     assert losses["heldout"][-1] < losses["heldout"][0]
     for f in ("frames.npy", "loss.png", "reconstructions.png", "config.json"):
@@ -310,7 +310,7 @@ def test_pretraining_lowers_heldout_loss_and_is_cached(tmp_path):
     assert np.load(path / "frames.npy").shape == (96, 64, 64, 3)
     # Reused: nothing is gathered or trained again, for any PPO seed.
     again = []
-    pretrain.ensure(dataclasses.replace(cfg, seed=3), log=again.append, progress=False)
+    pretrain.ensure(C.resolve(dataclasses.replace(cfg, seed=3)), log=again.append, progress=False)
     assert again == []
     # The frozen features come from the cached params.
     params = pretrain.load(cfg)
@@ -320,7 +320,7 @@ def test_pretraining_lowers_heldout_loss_and_is_cached(tmp_path):
 
 def test_pretraining_cache_with_another_config_is_refused(tmp_path):
     cfg = _cfg(tmp_path, "auto", *TINY_AUTO)
-    pretrain.ensure(cfg, log=quiet, progress=False)
+    pretrain.ensure(C.resolve(cfg), log=quiet, progress=False)
     other = dataclasses.replace(cfg, auto=dataclasses.replace(cfg.auto, lr=1e-3))
     with pytest.raises(C.ConfigError, match=r"different config.*auto\.lr.*--overwrite"):
         T.train(other, log=quiet, progress=False)
@@ -339,15 +339,15 @@ def test_pretraining_resumes_after_an_interrupted_epoch(tmp_path, monkeypatch):
 
     monkeypatch.setattr(rundir.Checkpoints, "save", save_then_die)
     with pytest.raises(KeyboardInterrupt):
-        pretrain.ensure(cfg, log=quiet, progress=False)
+        pretrain.ensure(C.resolve(cfg), log=quiet, progress=False)
     monkeypatch.setattr(rundir.Checkpoints, "save", real_save)
     logs = []
-    pretrain.ensure(cfg, log=logs.append, progress=False)
+    pretrain.ensure(C.resolve(cfg), log=logs.append, progress=False)
     assert any("resuming pretraining after epoch 1" in m for m in logs)
     assert not any("gathering" in m for m in logs)  # the frames were kept
 
     fresh = _cfg(tmp_path / "fresh", "auto", *TINY_AUTO)
-    pretrain.ensure(fresh, log=quiet, progress=False)
+    pretrain.ensure(C.resolve(fresh), log=quiet, progress=False)
     chex.assert_trees_all_equal(pretrain.load(cfg), pretrain.load(fresh))
 
 
@@ -365,19 +365,23 @@ def test_pretraining_stops_at_the_heldout_plateau():
 def test_pretraining_length_reuses_the_cache_shorter_or_longer(tmp_path):
     two = _cfg(tmp_path / "a", "auto", *TINY_AUTO)
     three = dataclasses.replace(two, auto=dataclasses.replace(two.auto, epochs=3))
-    pretrain.ensure(two, log=quiet, progress=False)
+    pretrain.ensure(C.resolve(two), log=quiet, progress=False)
     p2 = pretrain.load(two)
     logs = []
-    pretrain.ensure(three, log=logs.append, progress=False)  # not refused: trains one more
+    pretrain.ensure(
+        C.resolve(three), log=logs.append, progress=False
+    )  # not refused: trains one more
     assert any("resuming pretraining after epoch 2" in m for m in logs)
     assert sum("auto: epoch" in m for m in logs) == 1
     again = []
-    pretrain.ensure(two, log=again.append, progress=False)  # a longer cache serves epoch 2
+    pretrain.ensure(
+        C.resolve(two), log=again.append, progress=False
+    )  # a longer cache serves epoch 2
     assert not any("auto: epoch" in m or "gathering" in m for m in again)
     assert json.loads((pretrain.cache_path(two) / "losses.json").read_text())["used"] == 2
     chex.assert_trees_all_equal(pretrain.load(two), p2)
     straight = dataclasses.replace(three, runs=str(tmp_path / "b"))
-    pretrain.ensure(straight, log=quiet, progress=False)
+    pretrain.ensure(C.resolve(straight), log=quiet, progress=False)
     chex.assert_trees_all_equal(pretrain.load(three), pretrain.load(straight))
     with pytest.raises(AssertionError):  # the two passes differ: the check can fail
         chex.assert_trees_all_equal(pretrain.load(three), p2)
