@@ -1,0 +1,42 @@
+"""The one-off tools: the bit-identity check of two trees of runs."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+from experiments.tools import compare_runs
+from vrbfn_jax import config as C
+from vrbfn_jax import rundir
+from vrbfn_jax.record import begin
+
+
+def _run(root, rows, ev=None):
+    cfg = C.validate(C.TrainConfig(env="hgs", runs=str(root)))
+    path = rundir.run_path(cfg)
+    rundir.write_config(path, cfg, begin())
+    with (path / "metrics.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=rundir.CSV_FIELDS)
+        w.writeheader()
+        w.writerows({k: r.get(k, "") for k in rundir.CSV_FIELDS} for r in rows)
+    if ev is not None:
+        (path / "eval.json").write_text(json.dumps(ev))
+    return path
+
+
+def test_compare_runs_ignores_the_timing_columns_and_finds_a_changed_loss(tmp_path, capsys):
+    stat = {"mean": 1.0, "std": 0.0}
+    ev = {"policy": "greedy", "episodes": 2, "native_return": stat, "wall_s": 3.0}
+    row = {"update": 1, "env_steps": 1024, "loss": 0.5, "steps_per_s": 700.0}
+    _run(tmp_path / "old", [row], ev)
+    _run(tmp_path / "new", [{**row, "steps_per_s": 650.0}], {**ev, "wall_s": 4.0})
+    _run(tmp_path / "bad", [{**row, "loss": 0.50001}], ev)
+    out = tmp_path / "verdict.json"
+    assert compare_runs.main([str(tmp_path / "old"), str(tmp_path / "new"), "--out", str(out)]) == 0
+    verdict = json.loads(out.read_text())
+    assert verdict["all_same"] and "record" in verdict
+    (run,) = verdict["runs"].values()
+    assert run["same"] and run["eval_same"] and run["rows"] == [1, 1]
+    assert compare_runs.main([str(tmp_path / "old"), str(tmp_path / "bad")]) == 1
+    assert "DIFFERENT" in capsys.readouterr().out
+    assert compare_runs.main([str(tmp_path / "old"), str(tmp_path / "missing")]) == 1
