@@ -59,6 +59,7 @@ def test_a_missing_or_unwritable_root_is_one_line(tmp_path, capsys):
     assert "afile" in _one_line(capsys)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("damage", ["{not json", "half"])
 def test_a_damaged_config_is_named_kept_and_overwrite_starts_afresh(tmp_path, capsys, damage):
     path = rundir.run_path(cli.parse(_args(tmp_path)))
@@ -76,6 +77,7 @@ def test_a_damaged_config_is_named_kept_and_overwrite_starts_afresh(tmp_path, ca
     assert rundir.read_config(path)["env"] == "hgs"
 
 
+@pytest.mark.slow
 def test_a_damaged_eval_or_metrics_file_is_named(tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("VRBFN_DEBUG", "0")  # --debug below sets it; restored after the test
     args = [*_args(tmp_path), "--eval-episodes", "0", "--steps", "64"]
@@ -94,6 +96,7 @@ def test_a_damaged_eval_or_metrics_file_is_named(tmp_path, capsys, monkeypatch):
         cli.main([*args, "--debug"])
 
 
+@pytest.mark.slow
 def test_a_full_disk_during_a_checkpoint_keeps_the_last_good_one(
     tmp_path, capsys, monkeypatch, reference
 ):
@@ -120,6 +123,7 @@ def test_a_full_disk_during_a_checkpoint_keeps_the_last_good_one(
     _same_as(reference, tmp_path)
 
 
+@pytest.mark.slow
 def test_a_full_disk_during_a_metrics_row_and_the_cut_line_is_repaired(
     tmp_path, capsys, monkeypatch, reference
 ):
@@ -144,6 +148,7 @@ def test_a_full_disk_during_a_metrics_row_and_the_cut_line_is_repaired(
     _same_as(reference, tmp_path)  # rows 1 to 6 once each, as the uninterrupted run's
 
 
+@pytest.mark.slow
 def test_a_full_disk_during_the_evaluation_then_the_same_command_evaluates(
     tmp_path, capsys, monkeypatch, reference
 ):
@@ -165,6 +170,7 @@ def test_a_full_disk_during_the_evaluation_then_the_same_command_evaluates(
     assert json.loads((path / "eval.json").read_text())["episodes"] == 2
 
 
+@pytest.mark.slow
 @pytest.mark.xdist_group("ray")
 def test_a_sweep_cell_with_a_damaged_file_shows_that_line(tmp_path):
     cfg = S.SweepConfig(envs=("hgs",), seeds=(0,), steps=1024, runs=str(tmp_path), eval_episodes=2)

@@ -61,6 +61,7 @@ def test_a_second_command_refuses_before_writing_anything(tmp_path, capsys):
         holder.wait()
 
 
+@pytest.mark.slow
 def test_two_trainings_at_once_the_first_finishes_unharmed(tmp_path):
     args = [*ONE, "--steps", "384", "--eval-episodes", "2", "--runs", str(tmp_path)]
     path = rundir.run_path(cli.parse(args))
@@ -91,6 +92,7 @@ def test_two_trainings_at_once_the_first_finishes_unharmed(tmp_path):
     assert not (path / ".lock").exists()
 
 
+@pytest.mark.slow
 def test_a_dead_holders_lock_is_taken_over_with_a_warning(tmp_path):
     cfg = cli.parse([*ONE, "--runs", str(tmp_path)])
     path = rundir.run_path(cfg)
@@ -105,6 +107,7 @@ def test_a_dead_holders_lock_is_taken_over_with_a_warning(tmp_path):
     assert not (path / ".lock").exists()
 
 
+@pytest.mark.slow
 def test_a_lock_from_another_host_is_refused_until_break_lock(tmp_path):
     cfg = cli.parse([*ONE, "--runs", str(tmp_path)])
     path = rundir.run_path(cfg)
@@ -148,6 +151,7 @@ def test_an_unreadable_lock_is_named(tmp_path):
     lock.release(f)
 
 
+@pytest.mark.slow
 def test_a_shared_cache_waits_for_its_holder(tmp_path):
     # auto's pretraining cache: a second auto run waits for the first rather than refusing.
     holder = _holder_process(tmp_path)

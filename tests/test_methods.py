@@ -83,6 +83,7 @@ def test_encoder_decoder_shapes():
 # -- ResNet18 against torchvision ------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_resnet_matches_torchvision(resnet_weights):
     import torch
 
@@ -144,6 +145,7 @@ def _heads_and_trunk(method: A.Method, fixed, obs_shape=(64, 64, 3)) -> int:
     return sum(A.trainable_params(state).values())
 
 
+@pytest.mark.slow
 def test_trainable_parameter_counts():
     ae = cnn.AutoEncoder()
     ae_params = ae.init(jax.random.key(0), _frames(1))
@@ -188,6 +190,7 @@ def _batch(obs, t=4, b=16, seed=0):
     )
 
 
+@pytest.mark.slow
 def test_trainable_encoder_changes_and_decoder_gets_gradient():
     frames = _frames(64)
     for name in ("cnn", "cnn_auto"):
@@ -206,6 +209,7 @@ def test_trainable_encoder_changes_and_decoder_gets_gradient():
     )
 
 
+@pytest.mark.slow
 def test_cnn_auto_loss_includes_the_weighted_reconstruction_term():
     frames = _frames(64)
     trunk = cnn.ConvAuto()
@@ -230,6 +234,7 @@ def _cfg(tmp_path, method, *extra):
     return cli.parse([*SMALL, "--runs", str(tmp_path / "runs"), "--method", method, *extra])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["cnn", "cnn_auto", "cnn_rdm", "auto"])
 def test_each_method_trains_and_evaluates(tmp_path, method):
     extra = TINY_AUTO if method == "auto" else []
@@ -249,6 +254,7 @@ def test_each_method_trains_and_evaluates(tmp_path, method):
     assert saved["ppo"]["epochs"] == (4 if method in C.TRAINABLE else 10)
 
 
+@pytest.mark.slow
 def test_frozen_extractor_is_bit_identical_after_training(tmp_path):
     cfg = _cfg(tmp_path, "cnn_rdm")
     T.train(dataclasses.replace(cfg, eval_episodes=0), log=quiet, progress=False)
@@ -260,6 +266,7 @@ def test_frozen_extractor_is_bit_identical_after_training(tmp_path):
     )
 
 
+@pytest.mark.slow
 def test_resnet_method_runs_with_weights(tmp_path, resnet_weights):
     _, weights = resnet_weights
     cfg = _cfg(tmp_path, "resnet", "--resnet.weights", str(weights), "--eval-episodes", "2")
@@ -268,6 +275,7 @@ def test_resnet_method_runs_with_weights(tmp_path, resnet_weights):
     assert rundir.read_config(out.path)["resnet"]["weights"] == str(weights.resolve())
 
 
+@pytest.mark.slow
 def test_random_method_writes_config_and_eval_only(tmp_path):
     out = T.train(_cfg(tmp_path, "random", "--eval-episodes", "4"), log=quiet, progress=False)
     p = out.path
@@ -278,6 +286,7 @@ def test_random_method_writes_config_and_eval_only(tmp_path):
     assert again.status == "already_done"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["cnn", "cnn_rdm"])
 def test_sigkill_then_resume_is_bit_identical_per_method(tmp_path, method):
     args = [*SMALL, "--eval-episodes", "0", "--num-workers", "1", "--method", method]
@@ -299,6 +308,7 @@ def test_sigkill_then_resume_is_bit_identical_per_method(tmp_path, method):
 # -- auto's pretraining ----------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_pretraining_lowers_heldout_loss_and_is_cached(tmp_path):
     cfg = _cfg(tmp_path, "auto", *TINY_AUTO)
     logs = []
@@ -318,6 +328,7 @@ def test_pretraining_lowers_heldout_loss_and_is_cached(tmp_path):
     assert feats.shape == (2, 512)
 
 
+@pytest.mark.slow
 def test_pretraining_cache_with_another_config_is_refused(tmp_path):
     cfg = _cfg(tmp_path, "auto", *TINY_AUTO)
     pretrain.ensure(C.resolve(cfg), log=quiet, progress=False)
@@ -328,6 +339,7 @@ def test_pretraining_cache_with_another_config_is_refused(tmp_path):
     assert (pretrain.cache_path(cfg) / "losses.json").exists()  # nothing was lost
 
 
+@pytest.mark.slow
 def test_pretraining_resumes_after_an_interrupted_epoch(tmp_path, monkeypatch):
     cfg = _cfg(tmp_path, "auto", *TINY_AUTO)
     real_save = rundir.Checkpoints.save
@@ -362,6 +374,7 @@ def test_pretraining_stops_at_the_heldout_plateau():
     assert pretrain.stop_epoch([1.0], 3, 0.05) is None
 
 
+@pytest.mark.slow
 def test_pretraining_length_reuses_the_cache_shorter_or_longer(tmp_path):
     two = _cfg(tmp_path / "a", "auto", *TINY_AUTO)
     three = dataclasses.replace(two, auto=dataclasses.replace(two.auto, epochs=3))

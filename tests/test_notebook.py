@@ -28,6 +28,7 @@ def test_pair_in_sync(name):
     )
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", NAMES)
 def test_notebook_runs(name, tmp_path, monkeypatch):
     monkeypatch.setenv("VRBFN_NOTEBOOK_SMALL", "1")

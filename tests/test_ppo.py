@@ -239,6 +239,7 @@ def test_distributions_against_closed_forms():
 # A real learning check.
 
 
+@pytest.mark.slow
 def test_cartpole_reaches_195():
     from experiments.tools import cartpole
 

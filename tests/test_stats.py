@@ -17,6 +17,7 @@ def test_the_seed_interval_of_two_seeds_is_their_range():
     assert stats.seed_interval([5.0]) is None  # one seed: no interval
 
 
+@pytest.mark.slow
 def test_across_tasks_matches_the_formulas_and_repeats_itself():
     rng = np.random.default_rng(3)
     scores = {"vrbfn": rng.normal(1.0, 0.3, (5, 3)), "cnn": rng.normal(0.2, 0.3, (3, 3))}
@@ -40,6 +41,7 @@ def test_across_tasks_matches_the_formulas_and_repeats_itself():
     assert "p_reference_better" not in a["vrbfn"]
 
 
+@pytest.mark.slow
 def test_table1_across_normalises_by_the_papers_numbers(tmp_path):
     root = tmp_path / "results"
     paper = tables.PAPER

@@ -34,6 +34,7 @@ def test_inactive_is_the_max_below_tau():
     assert not SP.inactive(x, 0.0).any()  # nothing is below 0: tau 0 prunes nothing
 
 
+@pytest.mark.slow
 def test_sparsity_study_on_a_trained_run(trained, capsys):
     args, out = trained
     assert SP.main([*args, "--", "--frames", "24", "--taus", "0", "0.3"]) == 0
@@ -94,6 +95,7 @@ def test_noise_functions():
     np.testing.assert_array_equal(g, SN.gaussian(frames, 0.1, np.random.default_rng(0)))
 
 
+@pytest.mark.slow
 def test_noise_study_on_a_trained_run(trained):
     args, out = trained
     assert SN.main([*args, "--", "--gaussian", "0.5", "--salt-pepper", "0.5"]) == 0
@@ -108,6 +110,7 @@ def test_noise_study_on_a_trained_run(trained):
     assert SN.main([*args, "--", "--salt-pepper", "2"]) == 2
 
 
+@pytest.mark.slow
 def test_resize_study_pairs_the_same_states(trained):
     args, out = trained
     assert SR.main([*args, "--", "--frames", "40"]) == 0
@@ -118,6 +121,7 @@ def test_resize_study_pairs_the_same_states(trained):
     assert 0 < rec["image_mse"] < 0.05 and rec["feature_mse"] >= 0
 
 
+@pytest.mark.slow
 def test_paired_engines_that_part_are_caught(trained, monkeypatch):
     args, _ = trained
     run = E.load_trained(parse(args))
@@ -137,6 +141,7 @@ def test_paired_engines_that_part_are_caught(trained, monkeypatch):
         SR.paired_frames(parse(args), run, 200)
 
 
+@pytest.mark.slow
 def test_sizes_study_recomputes_the_masks(trained):
     args, out = trained
     assert SZ.main([*args, "--", "--sizes", "96"]) == 0
@@ -206,6 +211,7 @@ def test_study_tables_from_fixture_run_directories(tmp_path):
     } == first  # the same files
 
 
+@pytest.mark.slow
 def test_every_study_runs_on_a_resnet_run(tmp_path, resnet_weights):
     """The method with no committed run (its ImageNet weights cannot be fetched offline), on
     random weights: each study writes its JSON, level 0 / the trained size / tau 0 give

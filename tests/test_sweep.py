@@ -63,6 +63,7 @@ def fresh_ray():
     ray.shutdown()
 
 
+@pytest.mark.slow
 def test_a_sweep_runs_reports_a_bad_cell_and_skips_what_is_done(tmp_path, fresh_ray):
     cfg = _sweep(tmp_path, [0, 1, 2, 3])
     # Seed 2's directory holds a run of another config: that cell fails, the others run.
@@ -110,6 +111,7 @@ def test_a_sweep_runs_reports_a_bad_cell_and_skips_what_is_done(tmp_path, fresh_
     assert results2[0].eval == results[0].eval
 
 
+@pytest.mark.slow
 def test_a_cell_whose_worker_dies_is_retried_from_its_checkpoint(tmp_path, monkeypatch, fresh_ray):
     # SIGKILL of the worker after update 2, just after its checkpoint; the retry resumes there.
     monkeypatch.setenv("VRBFN_FAULT", "kill@2")
@@ -143,6 +145,7 @@ def _launch(args, log: Path) -> subprocess.Popen:
         )
 
 
+@pytest.mark.slow
 def test_ctrl_c_checkpoints_the_running_cells_and_the_same_command_resumes(tmp_path):
     runs = tmp_path / "runs"
     fast = ["--num-envs", "2", "--num-workers", "0", "--rollout-steps", "8"]

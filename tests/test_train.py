@@ -25,6 +25,7 @@ def _cfg(tmp_path, **kw) -> C.TrainConfig:
     return dataclasses.replace(cfg, **kw)
 
 
+@pytest.mark.slow
 def test_smoke_run_writes_every_artefact(tmp_path):
     cfg = _cfg(tmp_path)
     out = T.train(cfg, log=quiet, progress=False)
@@ -74,12 +75,14 @@ def test_smoke_run_writes_every_artefact(tmp_path):
     assert ev_s["policy"] == "sample" and ev_s["episodes"] == 3
 
 
+@pytest.mark.slow
 def test_same_seed_same_result(tmp_path):
     a = T.train(_cfg(tmp_path / "a", eval_episodes=0), log=quiet, progress=False)
     b = T.train(_cfg(tmp_path / "b", eval_episodes=0), log=quiet, progress=False)
     assert numbers(rundir.read_metrics(a.path)) == numbers(rundir.read_metrics(b.path))
 
 
+@pytest.mark.slow
 def test_config_mismatch_refused_unless_overwrite(tmp_path):
     cfg = _cfg(tmp_path, eval_episodes=0)
     T.train(cfg, log=quiet, progress=False)
@@ -120,6 +123,7 @@ def test_tiled_extraction_is_compared_and_old_runs_used_the_dense_masks():
     assert C.differences(saved, C.to_dict(tiled)) == ["vrbfn.tile: 0 -> 8"]
 
 
+@pytest.mark.slow
 def test_a_tiled_run_learns_as_the_dense_one_and_resumes_bit_identically(tmp_path, monkeypatch):
     """The tiles are part of the checkpointed extractor: an interrupted tiled run resumes to
     the uninterrupted one's final state. The floats differ from the dense run's, by rounding."""
@@ -158,6 +162,7 @@ def test_only_the_methods_own_section_is_compared():
     )
 
 
+@pytest.mark.slow
 def test_sigkill_then_resume_is_bit_identical(tmp_path):
     # One worker process: when the trainer is killed, the worker sees its pipe close and shuts
     # its simulators down.
@@ -182,6 +187,7 @@ def test_sigkill_then_resume_is_bit_identical(tmp_path):
     assert numbers(rundir.read_metrics(path_a)) == numbers(rundir.read_metrics(path_b))
 
 
+@pytest.mark.slow
 def test_sigint_saves_and_says_how_to_resume(tmp_path):
     args = [*SMALL, "--eval-episodes", "0", "--runs", str(tmp_path / "runs")]
     out = run_cli(args, tmp_path, {"VRBFN_FAULT": "sigint@3"})
@@ -192,6 +198,7 @@ def test_sigint_saves_and_says_how_to_resume(tmp_path):
     assert done.returncode == 0 and "resuming from the checkpoint at update 3" in done.stdout
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("actors", ["0", "2"])
 def test_ctrl_c_at_the_terminal_spares_the_simulators(tmp_path, actors):
     """A terminal's Ctrl-C reaches the whole process group, ViZDoom's engine processes too
@@ -206,6 +213,7 @@ def test_ctrl_c_at_the_terminal_spares_the_simulators(tmp_path, actors):
     assert [int(r["restarts"]) for r in rows] == [0, 0, 0]
 
 
+@pytest.mark.slow
 def test_nonfinite_loss_stops_and_keeps_last_checkpoint(tmp_path, monkeypatch):
     real = ppo.make_learner
 
@@ -230,6 +238,7 @@ def test_nonfinite_loss_stops_and_keeps_last_checkpoint(tmp_path, monkeypatch):
     assert not (out.path / "eval.json").exists()
 
 
+@pytest.mark.slow
 def test_simulator_killed_mid_run_is_restarted_and_logged(tmp_path, monkeypatch):
     monkeypatch.setenv("VRBFN_FAULT", "simkill@2")
     with pytest.warns(UserWarning, match="simulator died"):
@@ -291,6 +300,7 @@ def _corrupt(ckpt_dir: Path, update: int) -> None:
             f.write_bytes(b"not a checkpoint")
 
 
+@pytest.mark.slow
 def test_a_corrupt_checkpoint_is_skipped_for_the_newest_good_one(tmp_path, monkeypatch, capsys):
     """The newest checkpoint unreadable: a warning names it, the run resumes from the one
     before and ends bit-identical to an uninterrupted run; none readable: one line, exit 1."""
@@ -338,6 +348,7 @@ def _engines(tag: str) -> set[int]:
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("workers", ["0", "2"])
 def test_a_killed_trainer_leaves_no_simulator_behind(tmp_path, workers):
     """SIGKILL gives the trainer no chance to close its games: the watchdog (``envs.reaper``)
@@ -356,6 +367,7 @@ def test_a_killed_trainer_leaves_no_simulator_behind(tmp_path, workers):
 ACTORS = [*SMALL, "--eval-episodes", "0", "--actors", "2"]
 
 
+@pytest.mark.slow
 def test_actors_killed_trainer_resumes_bit_identically_and_leaves_no_simulator(tmp_path):
     """With actors, as in this process: same seed, same run; a SIGKILLed trainer's actors close
     their engines; the run resumed from its checkpoint equals the uninterrupted one."""
@@ -392,6 +404,7 @@ def test_actors_killed_trainer_resumes_bit_identically_and_leaves_no_simulator(t
 @pytest.mark.parametrize(
     "fault, match", [("actorkill", "actor 0 died"), ("simkill", "simulator died")]
 )
+@pytest.mark.slow
 def test_actors_a_dead_actor_or_simulator_is_replaced_and_logged(
     tmp_path, monkeypatch, fault, match
 ):
