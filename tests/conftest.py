@@ -1,12 +1,15 @@
 """Shared test helpers and fixtures: every helper that more than one test module uses lives here."""
 
+import atexit
 import contextlib
 import json
 import logging
 import math
 import os
+import shutil
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import jax
@@ -18,6 +21,30 @@ from vrbfn_jax import rundir
 from vrbfn_jax.record import begin
 
 ROOT = Path(__file__).resolve().parent.parent
+
+
+def _share_compilations():
+    """One XLA compilation cache on disk for the whole test run: its processes (the xdist
+    workers, the CLI runs, the Ray workers) compile the same small agents over and over, and
+    that compilation is most of a small run's time. A cached executable is the one XLA made, so
+    results are those of a fresh compile. The cache starts empty with each run (the process that
+    loads this file first makes it, the processes it starts inherit it) and goes with it."""
+    path = os.environ.get("VRBFN_TEST_JAX_CACHE")
+    if path is None:
+        path = tempfile.mkdtemp(prefix="vrbfn-test-jax-cache-")
+        os.environ["VRBFN_TEST_JAX_CACHE"] = path
+        atexit.register(shutil.rmtree, path, True)
+    settings = {
+        "jax_compilation_cache_dir": path,
+        "jax_persistent_cache_min_compile_time_secs": 0,
+        "jax_persistent_cache_min_entry_size_bytes": -1,
+    }
+    for name, value in settings.items():
+        os.environ[name.upper()] = str(value)  # for the processes the tests start
+        jax.config.update(name, value)
+
+
+_share_compilations()
 
 
 @contextlib.contextmanager

@@ -138,17 +138,20 @@ def test_resnet_without_weights_exits_2_with_how_to(capsys, monkeypatch):
 # -- parameter counts, against the paper's (section 5) ---------------------------------------
 
 
-def _heads_and_trunk(method: A.Method, fixed, obs_shape=(64, 64, 3)) -> int:
+def _heads_and_trunk(method: A.Method, obs_shape=(64, 64, 3)) -> int:
+    """The trainable parameters, counted on shapes alone (no init runs or compiles)."""
     learner = ppo.make_learner(ppo.PPOConfig(), HGS, 10, trunk=method.trunk)
+    fixed = jax.eval_shape(lambda k: method.init(k, obs_shape), jax.random.key(0))
     spec = A.input_spec(method, fixed, obs_shape)
-    state = learner.init(jax.random.key(0), spec.shape, spec.dtype)
+    state = jax.eval_shape(lambda k: learner.init(k, spec.shape, spec.dtype), jax.random.key(0))
     return sum(A.trainable_params(state).values())
 
 
-@pytest.mark.slow
 def test_trainable_parameter_counts():
     ae = cnn.AutoEncoder()
-    ae_params = ae.init(jax.random.key(0), _frames(1))
+    ae_params = jax.eval_shape(
+        ae.init, jax.random.key(0), jax.ShapeDtypeStruct((1, 64, 64, 3), jnp.uint8)
+    )
     cases = {
         "vrbfn": (A.vrbfn(C.VRBFNConfig()), 257_413),
         "cnn": (A.cnn_trainable("cnn", 1.0, 64), 209_957),
@@ -157,12 +160,10 @@ def test_trainable_parameter_counts():
         "auto": (A.auto(lambda: ae_params, 512, 64), 131_973),
     }
     for name, (method, want) in cases.items():
-        fixed = method.init(jax.random.key(0), (64, 64, 3))
-        assert _heads_and_trunk(method, fixed) == want, name
+        assert _heads_and_trunk(method) == want, name
     # resnet: two 512 -> 128 heads, like auto.
-    fake = jax.ShapeDtypeStruct((512,), jnp.float32)
     learner = ppo.make_learner(ppo.PPOConfig(), HGS, 10)
-    st = learner.init(jax.random.key(0), fake.shape)
+    st = jax.eval_shape(lambda k: learner.init(k, (512,)), jax.random.key(0))
     assert param_count(st.params.actor) + param_count(st.params.critic) == 131_973
 
 

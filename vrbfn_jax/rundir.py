@@ -146,12 +146,26 @@ def read_json(f: Path) -> dict | None:
     return _read_json(f) if f.exists() else None
 
 
+def _summary_writer(logdir: Path, purge_step: int):
+    """tensorboardX's writer, imported without torch. tensorboardX imports torch whenever it is
+    installed (the dev extra has it), only to recognise torch tensors, which a run never logs;
+    that import is 2 to 5 s of every run's start. So, unless torch is loaded already, it is
+    marked absent for the moment of the import (tensorboardX then uses numpy alone)."""
+    if "tensorboardX" not in sys.modules and "torch" not in sys.modules:
+        sys.modules["torch"] = None  # type: ignore[assignment]  # `import torch` fails
+        try:
+            import tensorboardX  # noqa: F401
+        finally:
+            del sys.modules["torch"]
+    from tensorboardX import SummaryWriter
+
+    return SummaryWriter(str(logdir), purge_step=purge_step)
+
+
 class MetricsLog:
     """metrics.csv (one row per update) and TensorBoard scalars, resumable at an update."""
 
     def __init__(self, path: Path, resume_update: int):
-        from tensorboardX import SummaryWriter
-
         self.csv_path = path / "metrics.csv"
         rows = read_metrics(path) if resume_update and self.csv_path.exists() else []
         # Rows written after the checkpoint we resume from are dropped: they will be redone.
@@ -167,7 +181,7 @@ class MetricsLog:
         except OSError as err:
             raise io_failure(err, "writing", self.csv_path) from err
         self._csv = csv.DictWriter(self._file, fieldnames=CSV_FIELDS)
-        self._tb = SummaryWriter(str(path / "tb"), purge_step=resume_update + 1)
+        self._tb = _summary_writer(path / "tb", resume_update + 1)
 
     def write(self, row: dict) -> None:
         clean = {k: row.get(k, "") for k in CSV_FIELDS}
