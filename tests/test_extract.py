@@ -331,3 +331,36 @@ def test_a_pruned_extractor_gives_the_full_features_at_the_kept_indices():
     np.testing.assert_allclose(got, full[:, idx], rtol=1e-6, atol=1e-7)
     with pytest.raises(ValueError, match="fields must be indices"):
         E.select(params, m, [40])
+
+
+def test_the_features_gradient_in_each_parameter_matches_finite_differences():
+    """What receptive fields that learn rest on: the features, masks included, differentiate
+    through a field's centre and width and through its colour centre and width. In float64,
+    central differences against autodiff, on fields wide enough to see several pixels."""
+    rng = np.random.default_rng(0)
+    images = jnp.asarray(rng.integers(0, 256, (2, 16, 16, 3), np.uint8))
+    with jax.enable_x64(True):
+        p = jax.tree.map(
+            lambda x: jnp.asarray(x, jnp.float64), E.init(jax.random.key(0), num_fields=6)
+        )
+        p = p._replace(sigma_xy=jnp.full_like(p.sigma_xy, 0.12), sigma_z=p.sigma_z * 3.0)
+        w = jnp.asarray(rng.normal(size=(2, 18)))
+
+        def f(q):
+            return jnp.sum(w * E.extract(q, E.masks(q, 16, 16), images))
+
+        grads = jax.grad(f)(p)
+        for name, idx in (
+            ("mu_xy", (2, 0)),
+            ("sigma_xy", (3, 1)),
+            ("mu_z", (1, 2)),
+            ("sigma_z", (4, 0)),
+        ):
+            h = 1e-6
+            leaf = getattr(p, name)
+            up = p._replace(**{name: leaf.at[idx].add(h)})
+            down = p._replace(**{name: leaf.at[idx].add(-h)})
+            fd = (f(up) - f(down)) / (2 * h)
+            got = getattr(grads, name)[idx]
+            assert abs(float(fd)) > 1e-6, name  # the check can fail: the slope is not zero
+            np.testing.assert_allclose(got, fd, rtol=1e-5, err_msg=name)
