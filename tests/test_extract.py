@@ -349,14 +349,13 @@ def test_the_features_gradient_in_each_parameter_matches_finite_differences():
         def f(q):
             return jnp.sum(w * E.extract(q, E.masks(q, 16, 16), images))
 
-        grads = jax.grad(f)(p)
+        grads, h = jax.grad(f)(p), 1e-6
         for name, idx in (
             ("mu_xy", (2, 0)),
             ("sigma_xy", (3, 1)),
             ("mu_z", (1, 2)),
             ("sigma_z", (4, 0)),
         ):
-            h = 1e-6
             leaf = getattr(p, name)
             up = p._replace(**{name: leaf.at[idx].add(h)})
             down = p._replace(**{name: leaf.at[idx].add(-h)})
