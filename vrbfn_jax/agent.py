@@ -9,9 +9,14 @@ A :class:`Method` (the paper's section 5) is one clear switch between two kinds:
 - **frozen** (vrbfn, auto, cnn_rdm, resnet): ``features(fixed, frames) -> float32[..., F]`` runs
   once per env step; the rollout stores features and the update never touches ``fixed`` (it
   sits beside the train state and in the checkpoint, never in the optimiser);
-- **trainable** (cnn, cnn_auto): ``features`` is the identity, the rollout stores the uint8
-  frames, and ``trunk`` (a Flax module ``frames -> (latent, aux_loss)``) is trained with the
-  heads by the PPO loss plus ``aux_coef`` times its auxiliary (reconstruction) loss.
+- **trainable** (cnn, cnn_auto, vrbfn_learned): ``features`` is the identity, the rollout stores
+  the uint8 frames, and ``trunk`` (a Flax module ``frames -> (latent, aux_loss)``) is trained
+  with the heads by the PPO loss plus ``aux_coef`` times its auxiliary (reconstruction) loss.
+  vrbfn_learned's trunk is VRBFN itself (``extract.LearnedVRBFN``), at a learning rate of its
+  own (``trunk_lr``), drawn as its ``vrbfn`` twin of the same seed.
+
+``init(key, obs_shape)`` gives a :class:`Drawn`: the frozen params, and for a trunk that starts
+from the extractor's draw its initial params (else the trunk's own init from the heads' key).
 
 ``random`` takes uniform random actions and has no agent: the host loop handles it alone.
 
@@ -30,7 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vrbfn_jax import cnn, extract, ppo
+from vrbfn_jax import cnn, dark, extract, ppo
 from vrbfn_jax import networks as nets
 
 # The paper's trainable-parameter counts (section 5), for the log line and the README.
@@ -41,7 +46,24 @@ PAPER_PARAMS = {
     "auto": "131k",
     "cnn_rdm": "148k",
     "resnet": "131k",
+    "vrbfn_learned": "none (not in the paper)",
 }
+
+
+class Drawn(NamedTuple):
+    """What a method's ``init`` draws from the extractor's key.
+
+    Attributes:
+      fixed: the frozen extractor's params (``{}`` if none).
+      trunk: the trainable trunk's initial params when they come from this draw (None: the
+        trunk's own init, from the heads' key).
+      report: what the run's ``fields.json`` records about the draw (dark fields pruned or
+        redrawn), or None.
+    """
+
+    fixed: dict
+    trunk: dict | None = None
+    report: dict | None = None
 
 
 class Method(NamedTuple):
@@ -49,11 +71,15 @@ class Method(NamedTuple):
 
     Attributes:
       name: the METHOD name.
-      init: ``(key, obs_shape) -> fixed``, the frozen extractor's params (``{}`` if none).
+      init: ``(key, obs_shape) -> Drawn``.
       features: ``(fixed, frames uint8[..., H, W, C]) -> inputs``: float32[..., F] features
         (frozen), or the frames themselves (trainable).
       trunk: the trainable encoder, or None for a frozen method.
       aux_coef: weight of the trunk's auxiliary loss in the PPO loss.
+      trunk_lr: the trunk's own Adam learning rate, its gradient out of the heads' clipping;
+        None: trained with the heads, at theirs.
+      fields: ``(trunk params, fixed) -> RBFParams``, the receptive fields as they stand (the
+        VRBFN methods), or None.
     """
 
     name: str
@@ -61,6 +87,8 @@ class Method(NamedTuple):
     features: Callable
     trunk: nn.Module | None = None
     aux_coef: float = 0.0
+    trunk_lr: float | None = None
+    fields: Callable | None = None
 
 
 def input_spec(method: Method, fixed, obs_shape) -> jax.ShapeDtypeStruct:
@@ -74,29 +102,68 @@ def _identity(fixed, frames):
     return frames
 
 
-def vrbfn(cfg) -> Method:
-    """The VRBFN extractor with the run's :class:`~vrbfn_jax.config.VRBFNConfig`."""
+def _field_draw(cfg, frames: Callable[[], np.ndarray] | None) -> Callable:
+    """``(key, channels) -> Settled``: the run's fields, drawn, then pruned or with the dark
+    redrawn (``vrbfn_jax.dark``) on ``frames()`` when ``cfg`` asks."""
 
-    def init(key: jax.Array, obs_shape: tuple[int, int, int]) -> dict:
-        h, w, c = obs_shape
-        rbf = extract.init(
+    def draw(key, channels):
+        return extract.init(
             key,
             cfg.num_fields,
-            c,
+            channels,
             sigma_xy_range=(cfg.sigma_xy_min, cfg.sigma_xy_max),
             sigma_z=cfg.sigma_z,
         )
+
+    def settled(key, channels) -> dark.Settled:
+        rbf = draw(key, channels)
+        if not (cfg.prune or cfg.regenerate):
+            return dark.Settled(rbf, None)
+        if frames is None:
+            raise ValueError("pruning or redrawing dark fields needs frames to measure them on")
+        if cfg.prune:
+            return dark.prune(rbf, frames(), cfg.prune)
+        return dark.regenerate(rbf, frames(), cfg.regenerate, lambda k: draw(k, channels), key)
+
+    return settled
+
+
+def vrbfn(cfg, frames: Callable[[], np.ndarray] | None = None) -> Method:
+    """The VRBFN extractor with the run's :class:`~vrbfn_jax.config.VRBFNConfig`; ``frames()``
+    gives the frames on which dark fields are found (for ``prune`` and ``regenerate``)."""
+    draw = _field_draw(cfg, frames)
+
+    def init(key: jax.Array, obs_shape: tuple[int, int, int]) -> Drawn:
+        h, w, c = obs_shape
+        rbf, report = draw(key, c)
         m = extract.masks(rbf, h, w)
         if cfg.tile:
-            return {"rbf": rbf, "masks": m, "tiles": extract.tiles(rbf, m, h, w, cfg.tile)}
-        return {"rbf": rbf, "masks": m}
+            fixed = {"rbf": rbf, "masks": m, "tiles": extract.tiles(rbf, m, h, w, cfg.tile)}
+            return Drawn(fixed, report=report)
+        return Drawn({"rbf": rbf, "masks": m}, report=report)
 
     def features(fixed: dict, frames: jax.Array) -> jax.Array:
         if "tiles" in fixed:
             return extract.extract_tiled(fixed["rbf"], fixed["tiles"], frames)
         return extract.extract(fixed["rbf"], fixed["masks"], frames)
 
-    return Method("vrbfn", init, features)
+    return Method("vrbfn", init, features, fields=lambda trunk, fixed: fixed["rbf"])
+
+
+def vrbfn_learned(cfg, frames: Callable[[], np.ndarray] | None = None) -> Method:
+    """VRBFN whose fields PPO trains at ``cfg.lr``, from the draw of ``vrbfn`` of the same seed
+    (pruned or redrawn alike)."""
+    draw = _field_draw(cfg, frames)
+    trunk = extract.LearnedVRBFN(cfg.num_fields, (cfg.sigma_xy_min, cfg.sigma_xy_max), cfg.sigma_z)
+
+    def init(key: jax.Array, obs_shape: tuple[int, int, int]) -> Drawn:
+        rbf, report = draw(key, obs_shape[-1])
+        return Drawn({}, {"params": {"fields": extract.to_free(rbf)}}, report)
+
+    def fields(trunk_params: dict, fixed: dict) -> extract.RBFParams:
+        return extract.from_free(trunk_params["params"]["fields"])
+
+    return Method("vrbfn_learned", init, _identity, trunk, 0.0, cfg.lr, fields)
 
 
 def cnn_rdm(std: float) -> Method:
@@ -104,7 +171,7 @@ def cnn_rdm(std: float) -> Method:
     enc = cnn.Encoder(relu_out=True, kernel_init=nn.initializers.normal(std))
 
     def init(key, obs_shape):
-        return enc.init(key, jnp.zeros((1, *obs_shape), jnp.uint8))
+        return Drawn(enc.init(key, jnp.zeros((1, *obs_shape), jnp.uint8)))
 
     return Method("cnn_rdm", init, enc.apply)
 
@@ -113,7 +180,7 @@ def cnn_trainable(name: str, recon_coef: float, obs_size: int) -> Method:
     """cnn (the encoder trained end to end) or cnn_auto (plus a decoder and its MSE)."""
     side = cnn.latent_side(obs_size)
     trunk = cnn.ConvAuto(side) if name == "cnn_auto" else cnn.ConvTrunk()
-    return Method(name, lambda key, obs_shape: {}, _identity, trunk, recon_coef)
+    return Method(name, lambda key, obs_shape: Drawn({}), _identity, trunk, recon_coef)
 
 
 def auto(load: Callable[[], dict], latent: int, obs_size: int) -> Method:
@@ -123,22 +190,25 @@ def auto(load: Callable[[], dict], latent: int, obs_size: int) -> Method:
     def features(fixed, frames):
         return ae.apply(fixed, frames, method=cnn.AutoEncoder.encode)
 
-    return Method("auto", lambda key, obs_shape: load(), features)
+    return Method("auto", lambda key, obs_shape: Drawn(load()), features)
 
 
 def resnet_method(load: Callable[[], dict]) -> Method:
     """torchvision's ResNet18 with the user's ImageNet weights, frozen: 512 pooled features."""
     from vrbfn_jax import resnet
 
-    return Method("resnet", lambda key, obs_shape: load(), resnet.features)
+    return Method("resnet", lambda key, obs_shape: Drawn(load()), resnet.features)
 
 
-def make_method(cfg) -> Method:
+def make_method(cfg, frames: Callable[[], np.ndarray] | None = None) -> Method:
     """The registry: the :class:`Method` of a :class:`~vrbfn_jax.config.TrainConfig` (not
-    ``random``)."""
+    ``random``). ``frames()``: the frames that dark fields are found on (``--vrbfn.prune``,
+    ``--vrbfn.regenerate``), gathered only when the extractor is drawn."""
     name = cfg.method
     if name == "vrbfn":
-        return vrbfn(cfg.vrbfn)
+        return vrbfn(cfg.vrbfn, frames)
+    if name == "vrbfn_learned":
+        return vrbfn_learned(cfg.vrbfn, frames)
     if name == "cnn_rdm":
         return cnn_rdm(cfg.cnn.rdm_std)
     if name in ("cnn", "cnn_auto"):
@@ -233,6 +303,7 @@ class Agent(NamedTuple):
       state: the initial :class:`~vrbfn_jax.ppo.TrainState`.
       key: the loop key (actions, updates, evaluation).
       acting: the jitted steps (:class:`Acting`).
+      report: what the draw found (:class:`Drawn`), for ``fields.json``; None if nothing.
     """
 
     method: Method
@@ -241,27 +312,34 @@ class Agent(NamedTuple):
     state: ppo.TrainState
     key: jax.Array
     acting: Acting
+    report: dict | None = None
 
 
 def _method_and_learner(plan) -> tuple[Method, ppo.Learner]:
     cfg = plan.cfg
-    method = make_method(cfg)
+    method = make_method(cfg, lambda: dark.training_frames(plan))
     spec = nets.ActionSpec.of(plan.action_space)
     learner = ppo.make_learner(
-        cfg.ppo, spec, plan.num_updates, trunk=method.trunk, aux_coef=method.aux_coef
+        cfg.ppo,
+        spec,
+        plan.num_updates,
+        trunk=method.trunk,
+        aux_coef=method.aux_coef,
+        trunk_lr=method.trunk_lr,
     )
     return method, learner
 
 
 def build(plan) -> Agent:
     """The agent of a :class:`~vrbfn_jax.config.Plan`: its method, learner, the extractor drawn
-    and the heads initialised from the plan's seed."""
+    (dark fields pruned or redrawn on training frames, if asked) and the heads initialised from
+    the plan's seed."""
     method, learner = _method_and_learner(plan)
     k_enc, k_init, k_loop = keys(plan.cfg.seed)
-    fixed = method.init(k_enc, plan.obs_shape)
-    steps = acting(method, learner, fixed, plan.obs_shape)
-    state = learner.init(k_init, steps.inputs.shape, steps.inputs.dtype)
-    return Agent(method, learner, fixed, state, k_loop, steps)
+    drawn = method.init(k_enc, plan.obs_shape)
+    steps = acting(method, learner, drawn.fixed, plan.obs_shape)
+    state = learner.init(k_init, steps.inputs.shape, steps.inputs.dtype, drawn.trunk)
+    return Agent(method, learner, drawn.fixed, state, k_loop, steps, drawn.report)
 
 
 def acting_of(plan, fixed) -> Acting:

@@ -16,8 +16,10 @@ from typing import NamedTuple
 from vrbfn_jax.envs import ENV_IDS, THREADED
 from vrbfn_jax.ppo import PPOConfig
 
-METHODS = ("vrbfn", "cnn", "cnn_auto", "auto", "cnn_rdm", "resnet", "random")
-TRAINABLE = ("cnn", "cnn_auto")
+METHODS = ("vrbfn", "cnn", "cnn_auto", "auto", "cnn_rdm", "resnet", "random", "vrbfn_learned")
+# Trained end to end from frames: the rollout stores frames, and PPO takes PPOConfig's defaults.
+TRAINABLE = ("cnn", "cnn_auto", "vrbfn_learned")
+VRBFN_METHODS = ("vrbfn", "vrbfn_learned")
 PIPELINE_PPO = {"lr": 3e-4, "epochs": 10, "num_minibatches": 16}
 EVAL_POLICIES = ("greedy", "sample")
 RESNET_ENV_VAR = "VRBFN_RESNET_WEIGHTS"
@@ -25,7 +27,7 @@ RESNET_ENV_VAR = "VRBFN_RESNET_WEIGHTS"
 
 @dataclasses.dataclass(frozen=True)
 class VRBFNConfig:
-    """The fixed VRBFN extractor (paper, section 3.1)."""
+    """The VRBFN extractor (paper, section 3.1): fixed (vrbfn), or trained (vrbfn_learned)."""
 
     num_fields: int = 334
     """Receptive fields; x 3 colour RBFs = the paper's 1002 features."""
@@ -40,7 +42,18 @@ class VRBFNConfig:
     T x T-pixel tiles, each field computed only where its mask has weight
     (``extract.extract_tiled``): the same features to float32 rounding, faster when acting on
     a few frames per core (``--actors``). It must divide obs_size. Floats differ from 0, so a
-    run does not repeat a tile=0 run bit for bit."""
+    run does not repeat a tile=0 run bit for bit. vrbfn only: learned fields move off tiles."""
+    lr: float = 1e-3
+    """vrbfn_learned: Adam learning rate of the fields (centres, log widths, colour centres and
+    log colour widths), annealed as PPO's if ppo.anneal_lr. The fields' gradient is kept out of
+    the heads' global-norm clipping. 0 leaves the fields as drawn."""
+    prune: float = 0.0
+    """tau > 0: before training, drop the fields whose largest activation over 1000
+    random-action frames of training seeds is below tau (``vrbfn_jax.dark``); the heads are
+    built on the fields kept. 0: keep all."""
+    regenerate: float = 0.0
+    """tau > 0: before training, redraw those dark fields instead, from the same distribution,
+    until every field is active at tau or 10 rounds have passed. 0: keep the first draw."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -104,7 +117,8 @@ class TrainConfig:
     env: str = "hgs"
     """Task: dtc, hgs, mwh, loc or reach."""
     method: str = "vrbfn"
-    """vrbfn, or a baseline of the paper: cnn, cnn_auto, auto, cnn_rdm, resnet, random."""
+    """vrbfn, or a baseline of the paper: cnn, cnn_auto, auto, cnn_rdm, resnet, random; or
+    vrbfn_learned, VRBFN whose fields PPO trains (the paper's open question)."""
     seed: int = 0
     """The one seed: params, actions, minibatches and env seeds all derive from it."""
     steps: int = 1_000_000
@@ -172,9 +186,10 @@ class TrainConfig:
     """The learner. On fixed features the pipeline takes Stable-Baselines3's PPO defaults for
     the update size (lr 3e-4, 10 epochs, minibatches of 64), not the Atari ones of
     ``PPOConfig``: an update is cheap, and on dtc's training curve (seed 0, 200k steps) they
-    reached a native return of 5.2 against 2.4. The end-to-end methods (cnn, cnn_auto) default
-    to ``PPOConfig``'s CleanRL Atari values (lr 2.5e-4, 4 epochs, 4 minibatches), made for PPO
-    that trains a CNN on pixels, at 2.5x less compute per update than 10 epochs."""
+    reached a native return of 5.2 against 2.4. The end-to-end methods (cnn, cnn_auto, and
+    vrbfn_learned, which also trains on frames) default to ``PPOConfig``'s CleanRL Atari
+    values (lr 2.5e-4, 4 epochs, 4 minibatches), made for PPO that trains a CNN on pixels, at
+    2.5x less compute per update than 10 epochs."""
 
 
 class ConfigError(ValueError):
@@ -222,6 +237,7 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         )
     if cfg.obs_size < 8:
         raise ConfigError(f"obs_size must be >= 8, got {cfg.obs_size}")
+    _check_vrbfn(cfg)
     tile = cfg.vrbfn.tile
     if cfg.method == "vrbfn" and (tile < 0 or (tile and cfg.obs_size % tile)):
         allowed = [t for t in range(1, cfg.obs_size + 1) if not cfg.obs_size % t]
@@ -259,6 +275,31 @@ def validate(cfg: TrainConfig) -> TrainConfig:
             f"(num_envs x rollout_steps = {cfg.num_envs * cfg.rollout_steps})"
         )
     return cfg
+
+
+def _check_vrbfn(cfg: TrainConfig) -> None:
+    """The VRBFN settings that a method does not use, or that cannot hold, as one line."""
+    v, default = cfg.vrbfn, VRBFNConfig()
+    flags = {"prune": v.prune, "regenerate": v.regenerate}
+    for name, tau in flags.items():
+        if not 0.0 <= tau < 1.0:
+            raise ConfigError(
+                f"--vrbfn.{name} {tau}: tau must be in [0, 1) (features lie in [0, 1]; 0 is off)"
+            )
+        if tau and cfg.method not in VRBFN_METHODS:
+            raise ConfigError(
+                f"--vrbfn.{name} applies to METHOD=vrbfn or vrbfn_learned, not {cfg.method}"
+            )
+    if v.prune and v.regenerate:
+        raise ConfigError("--vrbfn.prune and --vrbfn.regenerate exclude each other: choose one")
+    if not v.lr >= 0.0:
+        raise ConfigError(f"--vrbfn.lr {v.lr}: the fields' learning rate must be >= 0")
+    if v.lr != default.lr and cfg.method != "vrbfn_learned":
+        raise ConfigError(
+            f"--vrbfn.lr trains the fields of METHOD=vrbfn_learned only, not {cfg.method}"
+        )
+    if cfg.method == "vrbfn_learned" and v.tile:
+        raise ConfigError("--vrbfn.tile is for fixed fields (METHOD=vrbfn); learned ones move")
 
 
 def _workers(cfg: TrainConfig) -> int:
@@ -331,9 +372,11 @@ NOT_COMPARED = (
 # Fields added since runs were first saved, with the value that a saved config without them
 # ran with: such a run is the same run, not a different config.
 ADDED = {"actors": 0, "vrbfn.tile": 0, "label": ""}
+ADDED |= {"vrbfn.lr": VRBFNConfig.lr, "vrbfn.prune": 0.0, "vrbfn.regenerate": 0.0}
 # Each method's own settings: another method's section does not change what a run computes, so a
 # run is not refused for it (a new auto.* default must not orphan every vrbfn run).
-SECTIONS = {"vrbfn": "vrbfn", "cnn": "cnn", "cnn_auto": "cnn", "cnn_rdm": "cnn"}
+SECTIONS = {"vrbfn": "vrbfn", "vrbfn_learned": "vrbfn", "cnn": "cnn", "cnn_auto": "cnn"}
+SECTIONS |= {"cnn_rdm": "cnn"}
 SECTIONS |= {"auto": "auto", "resnet": "resnet", "random": None}
 
 

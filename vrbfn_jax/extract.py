@@ -38,6 +38,9 @@ __all__ = [
     "tiles",
     "extract_tiled",
     "VRBFN",
+    "LearnedVRBFN",
+    "to_free",
+    "from_free",
     "num_features",
     "field_geometry",
     "field_map",
@@ -503,6 +506,67 @@ class VRBFN(nn.Module):
         )
         m = self.variable("constants", "masks", lambda: masks(rbf.value, self.height, self.width))
         return extract(rbf.value, m.value, images)
+
+
+def to_free(params: RBFParams) -> dict:
+    """The unconstrained form that an optimiser trains: centres as they are, widths as logs.
+
+    Returns:
+      ``{"mu_xy": [N, 2], "log_sigma_xy": [N, 2], "mu_z": [N, C], "log_sigma_z": [N, C]}``.
+    """
+    return {
+        "mu_xy": jnp.asarray(params.mu_xy, jnp.float32),
+        "log_sigma_xy": jnp.log(jnp.asarray(params.sigma_xy, jnp.float32)),
+        "mu_z": jnp.asarray(params.mu_z, jnp.float32),
+        "log_sigma_z": jnp.log(jnp.asarray(params.sigma_z, jnp.float32)),
+    }
+
+
+def from_free(free: dict) -> RBFParams:
+    """The :class:`RBFParams` of a :func:`to_free` dict, valid whatever its values: widths are
+    ``exp`` of their logs (> 0), centres and colour centres clamped to [0, 1]."""
+    return RBFParams(
+        mu_xy=jnp.clip(free["mu_xy"], 0.0, 1.0),
+        sigma_xy=jnp.exp(free["log_sigma_xy"]),
+        mu_z=jnp.clip(free["mu_z"], 0.0, 1.0),
+        sigma_z=jnp.exp(free["log_sigma_z"]),
+    )
+
+
+class LearnedVRBFN(nn.Module):
+    """VRBFN whose fields are trained: ``frames [B, H, W, C] -> (features f32[B, N*C], 0)``.
+
+    The trainable trunk of ``METHOD=vrbfn_learned`` (the interface of ``ppo``'s trunks: latent
+    and an auxiliary loss, here none). Its one parameter, ``"fields"``, is the :func:`to_free`
+    dict; every call rebuilds the masks from it (:func:`from_free`) for the frames' size, so
+    acting and the loss always see the current fields, and the gradient reaches the centres and
+    widths through the masks as well as through Eq. 2. Flax's ``init`` draws the fields as
+    :func:`init`; a run starts instead from the draw of its frozen ``vrbfn`` twin
+    (``{"params": {"fields": to_free(rbf)}}``).
+    """
+
+    num_fields: int = 334
+    sigma_xy_range: tuple[float, float] = (0.005, 0.1)
+    sigma_z: float = 0.1
+    reconstructs = False  # its auxiliary loss is no reconstruction (logged as NaN)
+
+    @nn.compact
+    def __call__(self, frames: jax.Array) -> tuple[jax.Array, jax.Array]:
+        h, w, c = frames.shape[-3:]
+        free = self.param(
+            "fields",
+            lambda rng: to_free(
+                init(
+                    rng,
+                    self.num_fields,
+                    c,
+                    sigma_xy_range=self.sigma_xy_range,
+                    sigma_z=self.sigma_z,
+                )
+            ),
+        )
+        rbf = from_free(free)
+        return _extract(rbf, _masks(rbf, height=h, width=w), frames), jnp.zeros((), jnp.float32)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -59,7 +59,8 @@ class PPOConfig:
     vf_coef: float = 0.5
     """Value-loss coefficient (CleanRL; the PPO paper uses 1 with a shared trunk)."""
     max_grad_norm: float = 0.5
-    """Global-norm gradient clipping over actor and critic together (OpenAI baselines)."""
+    """Global-norm gradient clipping over actor and critic together (OpenAI baselines), and a
+    trainable encoder trained at the heads' rate."""
     clip_value: bool = False
     """Clip the value update like the policy (baselines' trick; off: Andrychowicz et al. 2021)."""
     norm_adv: bool = True
@@ -199,7 +200,9 @@ class Parts(NamedTuple):
       networks: the two heads.
       trunk: the trainable encoder, or None.
       num_updates: the length of the lr and std schedules.
-      tx: the optimiser (global-norm clipping, then Adam on the lr schedule).
+      trunk_lr: the trunk's own Adam learning rate, or None (the trunk goes with the heads).
+      tx: the optimiser (global-norm clipping, then Adam on the lr schedule; with ``trunk_lr``,
+        the trunk by its own Adam, outside the clipping).
       lr: ``(optimiser step) -> lr``.
       loss: :func:`vrbfn_jax.losses.ppo_loss` with its settings bound.
     """
@@ -209,6 +212,7 @@ class Parts(NamedTuple):
     networks: nets.Networks
     trunk: nn.Module | None
     num_updates: int
+    trunk_lr: float | None
     tx: optax.GradientTransformation
     lr: Callable
     loss: Callable
@@ -221,13 +225,22 @@ def std_at(parts: Parts, update_step: jax.Array) -> jax.Array:
     return jnp.float32(cfg.std_start) + frac * jnp.float32(cfg.std_end - cfg.std_start)
 
 
-def init(parts: Parts, key: jax.Array, obs_shape: tuple[int, ...], obs_dtype=jnp.float32):
-    """A fresh :class:`TrainState` for inputs ``obs_dtype[B, *obs_shape]``."""
+def init(
+    parts: Parts,
+    key: jax.Array,
+    obs_shape: tuple[int, ...],
+    obs_dtype=jnp.float32,
+    trunk_params: dict | None = None,
+):
+    """A fresh :class:`TrainState` for inputs ``obs_dtype[B, *obs_shape]``; the trunk starts
+    from ``trunk_params`` if given, else from its own init with a key from ``key``."""
     k_a, k_c = jax.random.split(key)
     dummy = jnp.zeros((1, *obs_shape), obs_dtype)
-    trunk_params = {}
-    if parts.trunk is not None:
-        trunk_params = parts.trunk.init(jax.random.fold_in(key, 2), dummy)
+    if parts.trunk is None:
+        trunk_params = {}
+    else:
+        if trunk_params is None:
+            trunk_params = parts.trunk.init(jax.random.fold_in(key, 2), dummy)
         dummy = parts.trunk.apply(trunk_params, dummy)[0]
     params = Params(
         parts.networks.actor.init(k_a, dummy), parts.networks.critic.init(k_c, dummy), trunk_params
@@ -267,10 +280,13 @@ def minibatch_step(parts: Parts, carry, data: dict):
     """One Adam step on one minibatch: ``((params, opt_state, std), data) -> (carry, metrics)``."""
     params, opt_state, std = carry
     (loss, aux), grads = jax.value_and_grad(parts.loss, has_aux=True)(params, data, std)
-    grad_norm = optax.tree.norm(grads)
+    clipped = grads if parts.trunk_lr is None else (grads.actor, grads.critic)
+    # The norm of what the clipping sees; a trunk of its own rate is checked for finiteness.
+    grad_norm = optax.tree.norm(clipped)
+    trunk_norm = optax.tree.norm(grads.trunk) if parts.trunk_lr is not None else 0.0
     updates, new_opt_state = parts.tx.update(grads, opt_state, params)
     params = optax.apply_updates(params, updates)
-    finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
+    finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm) & jnp.isfinite(trunk_norm)
     metrics = {
         "loss": loss,
         **aux,
@@ -380,7 +396,7 @@ class Learner(NamedTuple):
 
     Attributes:
       parts: what they are bound to (:class:`Parts`).
-      init: ``(key, obs_shape, obs_dtype) -> TrainState``.
+      init: ``(key, obs_shape, obs_dtype, trunk_params=None) -> TrainState``.
       act: ``(state, obs[B, ...], key) -> (action[B], log_prob f32[B], value f32[B])``, sampled.
       act_greedy: ``(state, obs[B, ...]) -> action[B]``, the most probable action (evaluation).
       value: ``(state, obs[B, ...]) -> f32[B]``.
@@ -412,19 +428,31 @@ class Learner(NamedTuple):
         return self.parts.networks
 
 
+def _trunk_apart(params: Params) -> Params:
+    """optax's labels of ``params``: the heads' leaves ``"heads"``, the trunk's ``"trunk"``."""
+    label = lambda tree, name: jax.tree.map(lambda _: name, tree)  # noqa: E731
+    return Params(
+        label(params.actor, "heads"), label(params.critic, "heads"), label(params.trunk, "trunk")
+    )
+
+
 def make_learner(
     config: PPOConfig,
     spec: ActionSpec,
     num_updates: int,
     trunk: nn.Module | None = None,
     aux_coef: float = 0.0,
+    trunk_lr: float | None = None,
 ) -> Learner:
     """PPO's functions for ``config``; ``num_updates`` is the length of the lr and std schedules.
 
     ``trunk``: an optional trainable encoder, ``trunk.apply(params, obs) -> (latent [B, L],
     aux_loss [])``, trained by the PPO loss plus ``aux_coef * aux_loss`` (CNNauto's
     reconstruction). Its ``reconstructs`` attribute says whether ``aux_loss`` is a
-    reconstruction loss, logged as ``recon_loss`` (NaN otherwise).
+    reconstruction loss, logged as ``recon_loss`` (NaN otherwise). ``trunk_lr``: the trunk's
+    own Adam learning rate (annealed as the heads' if ``anneal_lr``), its gradient outside the
+    heads' global-norm clipping, so that a trunk at rate 0 leaves the heads' update as without
+    it; None: the trunk is trained with the heads.
     """
     if num_updates < 1:
         raise ValueError(f"num_updates must be >= 1, got {num_updates}")
@@ -432,8 +460,17 @@ def make_learner(
         raise ValueError(f"invalid action spec {spec}; kind: discrete|continuous, n >= 1")
     cfg = config
     opt_steps = num_updates * cfg.epochs * cfg.num_minibatches
-    lr = optax.linear_schedule(cfg.lr, 0.0, opt_steps) if cfg.anneal_lr else (lambda _: cfg.lr)
+
+    def schedule(rate):
+        return optax.linear_schedule(rate, 0.0, opt_steps) if cfg.anneal_lr else (lambda _: rate)
+
+    lr = schedule(cfg.lr)
     tx = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(lr, eps=cfg.adam_eps))
+    if trunk_lr is not None:
+        tx = optax.multi_transform(
+            {"heads": tx, "trunk": optax.adam(schedule(trunk_lr), eps=cfg.adam_eps)},
+            _trunk_apart,
+        )
     networks = nets.make_networks(spec, cfg.hidden, cfg.activation)
     loss = functools.partial(
         losses.ppo_loss,
@@ -447,7 +484,7 @@ def make_learner(
         clip_value=cfg.clip_value,
         aux_coef=aux_coef,
     )
-    parts = Parts(cfg, spec, networks, trunk, num_updates, tx, lr, loss)
+    parts = Parts(cfg, spec, networks, trunk, num_updates, trunk_lr, tx, lr, loss)
     bind = functools.partial
     return Learner(
         parts,

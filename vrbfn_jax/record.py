@@ -201,12 +201,12 @@ def begin() -> Stamp:
     return Stamp(inv.command, inv.python, commit, dirty, date, time.perf_counter(), inv.extra)
 
 
-def write_text(path: Path, text: str) -> None:
-    """Writes a file whole or not at all (a temporary beside it, then a rename): a crash or a
-    full disk never leaves a truncated file in its place."""
+def write_text(path: Path, text: str | bytes) -> None:
+    """Writes a file (text, or bytes) whole or not at all (a temporary beside it, then a
+    rename): a crash or a full disk never leaves a truncated file in its place."""
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
-        with open(tmp, "w") as f:
+        with open(tmp, "wb" if isinstance(text, bytes) else "w") as f:
             f.write(text)
             f.flush()
             os.fsync(f.fileno())

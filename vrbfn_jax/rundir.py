@@ -24,7 +24,7 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
-from vrbfn_jax import __version__, ppo, record
+from vrbfn_jax import __version__, extract, ppo, record
 from vrbfn_jax import config as C
 
 CSV_FIELDS = (
@@ -64,6 +64,39 @@ def write_config(path: Path, cfg: C.TrainConfig, stamp: record.Stamp) -> None:
     saved = read_record(path)
     saved["resumes"] = [*saved.get("resumes", []), stamp.finish()]
     record.write_text(f, json.dumps({**saved, **body}, indent=2) + "\n")
+
+
+FIELDS_FILE = "fields.npz"
+
+
+def write_fields(path: Path, snapshots: dict[int, extract.RBFParams]) -> None:
+    """``fields.npz``: the receptive fields after each update of ``snapshots`` (0: as drawn),
+    as ``update`` int32[S] and the :class:`~vrbfn_jax.extract.RBFParams` arrays stacked,
+    float32[S, N, ...]."""
+    ups = sorted(snapshots)
+    arrays = {
+        name: np.stack([np.asarray(getattr(snapshots[u], name), np.float32) for u in ups])
+        for name in extract.RBFParams._fields
+    }
+    buf = io.BytesIO()
+    np.savez_compressed(buf, update=np.asarray(ups, np.int32), **arrays)
+    record.write_text(path / FIELDS_FILE, buf.getvalue())
+
+
+def read_fields(path: Path) -> dict[int, extract.RBFParams]:
+    """``fields.npz`` as written by :func:`write_fields` (``{}`` if there is none)."""
+    f = path / FIELDS_FILE
+    if not f.exists():
+        return {}
+    try:
+        with np.load(f) as z:
+            names = extract.RBFParams._fields
+            return {
+                int(u): extract.RBFParams(*(z[n][i] for n in names))
+                for i, u in enumerate(z["update"])
+            }
+    except (OSError, ValueError, KeyError) as err:
+        raise unreadable(f, _first_line(err)) from None
 
 
 class RunIOError(RuntimeError):

@@ -182,6 +182,8 @@ def _train(cfg: C.TrainConfig, path: Path, stamp: record.Stamp, log, progress) -
 
     agent = A.build(plan)
     _log_agent(plan, agent, log)
+    if agent.report is not None:
+        _record_draw(path, agent.report, stamp, log)
     ckpt = rundir.Checkpoints(path)
     resume = Resume(0, agent.state, agent.fixed, agent.key, {"episodes": 0, "restarts": 0})
     like = {"state": agent.state, "fixed": agent.fixed, "key": agent.key}
@@ -233,6 +235,44 @@ def _log_agent(plan: C.Plan, agent: A.Agent, log) -> None:
         f"{counts['critic']:,}{trunk} = {sum(counts.values()):,} "
         f"(paper, {cfg.method}: {A.PAPER_PARAMS[cfg.method]})"
     )
+
+
+def _record_draw(path: Path, report: dict, stamp: record.Stamp, log) -> None:
+    """fields.json: which dark fields were pruned or redrawn before training (written once: a
+    resumed run draws the same)."""
+    n, dark = report["fields"], len(report["dark"])
+    if report["mode"] == "prune":
+        what = f"{len(report['kept'])} of {n} fields kept"
+    else:
+        what = f"redrawn in {report['rounds']} round(s), {len(report['dark_after'])} still dark"
+    log(f"dark fields at tau {report['tau']}: {dark} of {n} on {report['frames']} frames; {what}")
+    if not (path / "fields.json").exists():
+        record.write_json(path / "fields.json", report, stamp)
+
+
+# Snapshots of fields that train (fields.npz), over the run; fixed ones are kept as drawn.
+SNAPSHOTS = 20
+
+
+class _Fields:
+    """The run's ``fields.npz``: the receptive fields as drawn, and, for a method whose fields
+    train, after every ``1/SNAPSHOTS`` of the updates and the last."""
+
+    def __init__(self, agent: A.Agent, path: Path, start: int, total: int):
+        self.fields, self.path, self.total = agent.method.fields, path, total
+        self.every = max(1, total // SNAPSHOTS) if agent.method.trunk is not None else 0
+        self.snaps = {}
+        if self.fields is None:
+            return
+        self.snaps = {u: f for u, f in rundir.read_fields(path).items() if u <= start}
+        if 0 not in self.snaps:
+            self.take(0, agent.state, agent.fixed)
+
+    def take(self, done: int, state: ppo.TrainState, fixed: dict) -> None:
+        if done and not (self.every and (done % self.every == 0 or done == self.total)):
+            return
+        self.snaps[done] = bridge.to_host(self.fields(state.params.trunk, fixed))
+        rundir.write_fields(self.path, self.snaps)
 
 
 def _train_wall(rows: list[dict], plan: C.Plan) -> float:
@@ -325,6 +365,7 @@ def _loop(
     restarts_before = int(resume.meta["restarts"])
     counts = {"episodes": int(resume.meta["episodes"]), "restarts": restarts_before}
     metrics_log = rundir.MetricsLog(path, start)
+    snapshots = _Fields(agent, path, start, total)
     shown = _Progress(plan, start, progress, log)
     acting = None
 
@@ -354,6 +395,7 @@ def _loop(
                 times = {"batch": plan.batch_steps, "wall": time.perf_counter() - t_row}
                 row = _row(done, state, got, m, {**times, "learn": t_learn}, counts)
                 metrics_log.write(row)
+                snapshots.take(done, state, fixed)
                 shown.show(row)
                 if done % cfg.checkpoint_every == 0 or done == total:
                     save(done)

@@ -98,7 +98,7 @@ def main(argv=None):
 
     # Extraction alone, on the batch the loop extracts at every step.
     enc = make_method(cfg)
-    fixed = enc.init(jax.random.key(0), (cfg.obs_size, cfg.obs_size, 3))
+    fixed = enc.init(jax.random.key(0), (cfg.obs_size, cfg.obs_size, 3)).fixed
     frames = jnp.asarray(
         np.random.default_rng(0).integers(
             0, 256, (cfg.num_envs, cfg.obs_size, cfg.obs_size, 3), dtype=np.uint8

@@ -33,9 +33,8 @@ import numpy as np
 from experiments.studies import common as _study_cli
 from vrbfn_jax import agent as A
 from vrbfn_jax import config as C
-from vrbfn_jax import evaluate
+from vrbfn_jax import dark, evaluate
 from vrbfn_jax import evaluate as E
-from vrbfn_jax.envs.vector import VectorEnv
 
 TAUS = (0.01, 0.1, 0.2)
 EXTRACTOR_SEEDS = (0, 1, 2, 3, 4)
@@ -46,24 +45,10 @@ FRAMES_BRANCH = 3  # under the eval branch: SeedSequence([seed, 1, 3])
 def gather_frames(cfg: C.TrainConfig, run: E.Trained, n: int) -> np.ndarray:
     """``uint8[n, H, W, C]``: frames of test-seed episodes, random actions (reach: greedy)."""
     seq = [cfg.seed, evaluate.EVAL_BRANCH, FRAMES_BRANCH]
-    rng = np.random.default_rng(seq)
-    out = []
-    plan = run.plan
-    with VectorEnv(
-        cfg.env, cfg.num_envs, plan.num_workers, seed=seq, env_kwargs=plan.env_kwargs
-    ) as v:
-        obs = v.reset()
-        space = v.single_action_space
-        while sum(len(o) for o in out) < n:
-            out.append(obs)
-            if cfg.env == "reach":
-                actions = np.asarray(run.agent.acting.greedy_step(run.state, run.fixed, obs))
-            elif hasattr(space, "n"):
-                actions = rng.integers(0, space.n, len(obs))
-            else:
-                actions = rng.uniform(space.low, space.high, (len(obs), *space.shape))
-            obs, *_ = v.step(actions)
-    return np.concatenate(out)[:n]
+    act = None
+    if cfg.env == "reach":
+        act = lambda obs: np.asarray(run.agent.acting.greedy_step(run.state, run.fixed, obs))  # noqa: E731
+    return dark.random_frames(run.plan, seq, n, np.random.default_rng(seq), act)
 
 
 def heads_input(run: E.Trained, fixed: dict, frames: np.ndarray, batch: int = 200) -> np.ndarray:
@@ -96,7 +81,7 @@ def prune(state, dead: np.ndarray):
 
 def extractor(cfg: C.TrainConfig, run: E.Trained, seed: int, obs_shape) -> dict:
     """The frozen extractor that ``agent.build`` draws for PPO seed ``seed``."""
-    return run.agent.method.init(A.keys(seed)[0], obs_shape)
+    return run.agent.method.init(A.keys(seed)[0], obs_shape).fixed
 
 
 def study(cfg: C.TrainConfig, n_frames: int, taus, log=print) -> dict:
