@@ -15,6 +15,10 @@ EVAL_EPISODES ?= 1000
 RUNS          ?= runs
 ACTORS        ?= 0
 TILE          ?= 0
+PRUNE         ?= 0
+REGENERATE    ?= 0
+# A run variant lives in <method>-<label>/; dark fields pruned or redrawn name their own.
+LABEL         ?= $(if $(filter-out 0,$(PRUNE)),prune$(PRUNE))$(if $(filter-out 0,$(REGENERATE)),regenerate$(REGENERATE))
 
 ENVS          ?= $(ENV)
 METHODS       ?= $(METHOD)
@@ -69,7 +73,8 @@ test-fast: $(STAMP)
 exp: $(STAMP)
 	$(PY) -m experiments.train --env $(ENV) --seed $(SEED) --method $(METHOD) \
 	    --steps $(STEPS) --eval-episodes $(EVAL_EPISODES) --runs $(RUNS) --actors $(ACTORS) \
-	    --vrbfn.tile $(TILE)
+	    --vrbfn.tile $(TILE) --vrbfn.prune $(PRUNE) --vrbfn.regenerate $(REGENERATE) \
+	    --label "$(LABEL)"
 
 # A grid of runs on Ray (a local cluster, or RAY_ADDRESS's); TRAIN_ARGS go to every cell.
 sweep: $(STAMP)

@@ -140,10 +140,13 @@ def test_resnet_without_weights_exits_2_with_how_to(capsys, monkeypatch):
 
 def _heads_and_trunk(method: A.Method, obs_shape=(64, 64, 3)) -> int:
     """The trainable parameters, counted on shapes alone (no init runs or compiles)."""
-    learner = ppo.make_learner(ppo.PPOConfig(), HGS, 10, trunk=method.trunk)
-    fixed = jax.eval_shape(lambda k: method.init(k, obs_shape), jax.random.key(0))
-    spec = A.input_spec(method, fixed, obs_shape)
-    state = jax.eval_shape(lambda k: learner.init(k, spec.shape, spec.dtype), jax.random.key(0))
+    learner = ppo.make_learner(
+        ppo.PPOConfig(), HGS, 10, trunk=method.trunk, trunk_lr=method.trunk_lr
+    )
+    drawn = jax.eval_shape(lambda k: method.init(k, obs_shape), jax.random.key(0))
+    spec = A.input_spec(method, drawn.fixed, obs_shape)
+    init = lambda k, t: learner.init(k, spec.shape, spec.dtype, t)  # noqa: E731
+    state = jax.eval_shape(init, jax.random.key(0), drawn.trunk)
     return sum(A.trainable_params(state).values())
 
 
@@ -154,6 +157,8 @@ def test_trainable_parameter_counts():
     )
     cases = {
         "vrbfn": (A.vrbfn(C.VRBFNConfig()), 257_413),
+        # The same heads, and the fields: 334 x (2 + 2 + 3 + 3).
+        "vrbfn_learned": (A.vrbfn_learned(C.VRBFNConfig()), 257_413 + 3_340),
         "cnn": (A.cnn_trainable("cnn", 1.0, 64), 209_957),
         "cnn_auto": (A.cnn_trainable("cnn_auto", 1.0, 64), 271_496),
         "cnn_rdm": (A.cnn_rdm(0.1), 148_357),
@@ -168,7 +173,7 @@ def test_trainable_parameter_counts():
 
 
 def test_cnn_rdm_weights_are_normal_with_the_paper_std():
-    fixed = A.cnn_rdm(0.1).init(jax.random.key(0), (64, 64, 3))
+    fixed = A.cnn_rdm(0.1).init(jax.random.key(0), (64, 64, 3)).fixed
     w = np.concatenate([np.ravel(x) for x in jax.tree.leaves(fixed) if np.ndim(x) == 4])
     assert abs(w.std() - 0.1) < 0.005 and abs(w.mean()) < 0.005
 

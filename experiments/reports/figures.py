@@ -18,6 +18,7 @@ from experiments.reports import stats, tables
 # One colour per method in every figure (matplotlib's tab10, in the paper's order); a labelled
 # variant takes its method's colour, dashed.
 COLORS = dict(zip(tables.METHODS, ("C1", "C0", "C2", "C3", "C4", "C5", "C7"), strict=True))
+COLORS["vrbfn_learned"] = "C6"
 
 
 def style(row: str) -> dict:

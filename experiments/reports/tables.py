@@ -36,7 +36,10 @@ LABELS = {
     "resnet": "RESNet",
     "auto": "Auto",
     "random": "Random action",
+    "vrbfn_learned": "VRBFN, learned fields",
 }
+# Methods beyond the paper's: a row after the method named, only where they have a run.
+AFTER = {"vrbfn_learned": "vrbfn"}
 
 # The paper's Table 1 (native ViZDoom reward) and Table 2 (loc: the native return; reach: read
 # as the outcome, +1 a success and -1 a failure: see results/README.md), mean and std.
@@ -277,9 +280,12 @@ def rows_of(runs: list[Run], envs) -> tuple[str, ...]:
     """The paper's methods, then each labelled variant that has a run on one of ``envs``, after
     its method."""
     variants = sorted({r.row for r in runs if r.label and r.env in envs})
+    run_methods = {r.method for r in runs if r.env in envs}
     out = []
     for m in METHODS:
-        out += [m, *(v for v in variants if v.split("-", 1)[0] == m)]
+        extra = [e for e, after in AFTER.items() if after == m and e in run_methods]
+        for k in (m, *extra):
+            out += [k, *(v for v in variants if v.split("-", 1)[0] == k)]
     return tuple(out)
 
 
