@@ -124,14 +124,16 @@ display(Image(filename=str(gif)))
 # used there).
 
 # %%
-if cfg.method == "vrbfn":
-    rbf, masks = run.fixed["rbf"], run.fixed["masks"]
+fields_of = run.agent.method.fields  # the VRBFN methods' fields as they stand, else None
+if fields_of is not None:
+    rbf = fields_of(run.state.params.trunk, run.fixed)
     h, w = frames.shape[1:3]
+    masks = E.masks(rbf, h, w)
     kernel = np.asarray(run.state.params.actor["params"]["Dense_0"]["kernel"])  # [N*C, hidden]
     n = rbf.num_fields
     weight_norm = np.linalg.norm(kernel.reshape(n, -1), axis=1)
     t = len(frames) // 2
-    feats = run.agent.method.features(run.fixed, jnp.asarray(frames[t : t + 1]))[0]
+    feats = run.agent.acting.heads_input(run.state, run.fixed, jnp.asarray(frames[t : t + 1]))[0]
     chosen = int(np.argmax(outputs[t])) if discrete else 0
 
     def logit(f):
@@ -156,6 +158,49 @@ if cfg.method == "vrbfn":
     show(fig)
 else:
     print(f"{cfg.method}: no receptive fields to draw")
+
+# %% [markdown]
+# ## The fields over training
+#
+# `fields.npz` keeps the run's fields as drawn and, for `vrbfn_learned`, after every 1/20 of
+# the updates. Drawn over a frame of the task: each field's centre and one-sigma ellipse as
+# drawn (white, dashed) and at the end (pink), a line from where each centre started to where
+# it ended; then the snapshots as an animation, `fields_over_training.gif` in the run directory.
+# Fixed VRBFN has one snapshot: its fields as drawn (pruned or redrawn, if the run asked).
+
+# %%
+from experiments.reports import figures  # noqa: E402
+from vrbfn_jax import rundir  # noqa: E402
+
+snaps = rundir.read_fields(run.path)
+if snaps:
+    ups = sorted(snaps)
+    first, last = snaps[ups[0]], snaps[ups[-1]]
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4.6))
+    figures.draw_fields(axes[0], frames[0], first, last if len(ups) > 1 else None)
+    axes[0].set_title(f"as drawn and at update {ups[-1]}", fontsize=9)
+    d = figures.moved(first, last, *frames.shape[1:3])
+    axes[1].hist(d["centre"], bins=30, color="C6")
+    axes[1].set_xlabel("distance a centre moved (pixels)")
+    axes[1].set_ylabel("fields")
+    fig.tight_layout()
+    show(fig)
+    if len(ups) > 1:
+        fig, ax = plt.subplots(figsize=(4.6, 4.6))
+
+        def draw_snapshot(i):
+            ax.clear()
+            figures.draw_fields(ax, frames[0], first, snaps[ups[i]])
+            ax.set_title(f"update {ups[i]}", fontsize=9)
+
+        gif = run.path / "fields_over_training.gif"
+        animation.FuncAnimation(fig, draw_snapshot, frames=len(ups), interval=300).save(
+            gif, writer=animation.PillowWriter(fps=3)
+        )
+        plt.close(fig)
+        display(Image(filename=str(gif)))
+else:
+    print(f"{cfg.method}: no fields.npz in {run.path}")
 
 # %% [markdown]
 # ## `auto`: the autoencoder's reconstructions (Figure 11)

@@ -29,8 +29,11 @@ def test_pair_in_sync(name):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", NAMES)
-def test_notebook_runs(name, tmp_path, monkeypatch):
+@pytest.mark.parametrize(
+    "name, method",
+    [("activation_maps", None), ("trained_agent", "vrbfn"), ("trained_agent", "vrbfn_learned")],
+)
+def test_notebook_runs(name, method, tmp_path, monkeypatch):
     monkeypatch.setenv("VRBFN_NOTEBOOK_SMALL", "1")
     monkeypatch.setenv("PYTHONPATH", str(ROOT))  # as make lab: experiments.* from the checkout
     if name == "trained_agent":  # a tiny trained run for it to look at
@@ -40,7 +43,7 @@ def test_notebook_runs(name, tmp_path, monkeypatch):
         from tests.conftest import SMALL, quiet
         from vrbfn_jax import train as T
 
-        args = [*SMALL, "--runs", str(tmp_path / "runs")]
+        args = [*SMALL, "--runs", str(tmp_path / "runs"), "--method", method]
         T.train(parse(args), log=quiet, progress=False)
         monkeypatch.setenv("VRBFN_RUN_ARGS", json.dumps(args))
     monkeypatch.setenv("MPLBACKEND", "Agg")
@@ -53,8 +56,10 @@ def test_notebook_runs(name, tmp_path, monkeypatch):
     errors = [o for c in nb.cells for o in c.get("outputs", []) if o.get("output_type") == "error"]
     assert not errors, errors
     if name == "trained_agent":
-        gif = tmp_path / "runs/hgs/vrbfn/seed0/greedy_episode.gif"
-        assert gif.read_bytes()[:3] == b"GIF"
+        run = tmp_path / f"runs/hgs/{method}/seed0"
+        assert (run / "greedy_episode.gif").read_bytes()[:3] == b"GIF"
+        # The fields over training: an animation where they move.
+        assert (run / "fields_over_training.gif").exists() == (method == "vrbfn_learned")
         images = [
             o for c in nb.cells for o in c.get("outputs", []) if "image/png" in o.get("data", {})
         ]

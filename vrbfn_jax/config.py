@@ -359,6 +359,31 @@ def to_dict(cfg) -> dict:
     return dataclasses.asdict(cfg)
 
 
+def from_dict(saved: dict) -> TrainConfig:
+    """A saved config (``to_dict``'s, from a run's config.json) as a :class:`TrainConfig`; a
+    field it lacks takes its default, one it has that no longer exists is left out."""
+
+    def build(cls, d: dict):
+        kw = {}
+        for f in dataclasses.fields(cls):
+            if f.name in d:
+                v = d[f.name]
+                sub = _SECTION_TYPES.get(f.name) if cls is TrainConfig else None
+                kw[f.name] = build(sub, v) if sub is not None else v
+        return cls(**kw)
+
+    return build(TrainConfig, saved)
+
+
+_SECTION_TYPES = {
+    "vrbfn": VRBFNConfig,
+    "cnn": CNNConfig,
+    "auto": AutoConfig,
+    "resnet": ResNetConfig,
+    "ppo": PPOConfig,
+}
+
+
 # Fields that change where a run lives or how it is driven, not what it computes.
 NOT_COMPARED = (
     "runs",

@@ -143,6 +143,83 @@ def performance_profile(runs: list[tables.Run], path: Path, policy: str) -> Path
     return _save(fig, path)
 
 
+def task_frame(cfg: dict) -> np.ndarray:
+    """``uint8[H, W, C]``: the first frame of the first training env of the run of ``cfg`` (a
+    saved config dict), to draw its fields over."""
+    from vrbfn_jax import config as C
+    from vrbfn_jax import dark
+
+    plan = C.resolve(C.from_dict(cfg))
+    seed = plan.cfg.seed
+    return dark.random_frames(plan, [seed, 0, 0], 1, np.random.default_rng(seed))[0]
+
+
+def draw_fields(ax, frame: np.ndarray, start, end=None, color: str = "C6") -> None:
+    """``start`` (``extract.RBFParams``) over ``frame``: each field's centre and one-sigma
+    ellipse, white and dashed; with ``end``, the fields there in ``color`` and a line from each
+    centre's start to its end."""
+    from matplotlib.patches import Ellipse
+
+    from vrbfn_jax import extract
+
+    h, w = frame.shape[:2]
+    ax.imshow(frame, extent=(-0.5, w - 0.5, h - 0.5, -0.5))
+    for rbf, style_ in ((start, {"ec": "w", "ls": "--", "lw": 0.5}), (end, {"ec": color})):
+        if rbf is None:
+            continue
+        centres, sizes = extract.field_geometry(rbf, h, w)
+        for (cx, cy), (sx, sy) in zip(centres, sizes, strict=True):
+            ax.add_patch(Ellipse((cx, cy), 2 * sx, 2 * sy, fill=False, alpha=0.6, **style_))
+    if end is not None:
+        a, b = extract.field_geometry(start, h, w)[0], extract.field_geometry(end, h, w)[0]
+        for (x0, y0), (x1, y1) in zip(a, b, strict=True):
+            ax.plot([x0, x1], [y0, y1], color=color, lw=0.6)
+        ax.scatter(b[:, 0], b[:, 1], s=3, color=color)
+    ax.set_xlim(-0.5, w - 0.5)
+    ax.set_ylim(h - 0.5, -0.5)
+    ax.set_xticks([])
+    ax.set_yticks([])
+
+
+def moved(start, end, h: int, w: int) -> dict[str, np.ndarray]:
+    """How far each field went, float32[N] each: ``centre`` (pixels), and ``width`` and
+    ``colour_width``, log-ratios of the end's widths to the start's (mean over axes, channels)."""
+    a, b = np.asarray(start.mu_xy), np.asarray(end.mu_xy)
+    return {
+        "centre": np.hypot((b - a)[:, 0] * w, (b - a)[:, 1] * h),
+        "width": np.log(np.asarray(end.sigma_xy) / np.asarray(start.sigma_xy)).mean(axis=1),
+        "colour_width": np.log(np.asarray(end.sigma_z) / np.asarray(start.sigma_z)).mean(axis=1),
+    }
+
+
+def fields_figure(run: tables.Run, path: Path) -> Path | None:
+    """The fields of a ``vrbfn_learned`` run as drawn and after training, over a frame of its
+    task, and how far they moved. None when its ``fields.npz`` has fewer than two snapshots."""
+    from vrbfn_jax import rundir
+
+    snaps = rundir.read_fields(run.path)
+    if len(snaps) < 2:
+        return None
+    first, last = snaps[min(snaps)], snaps[max(snaps)]
+    frame = task_frame(rundir.read_config(run.path))
+    h, w = frame.shape[:2]
+    plt = _plt()
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4.6), gridspec_kw={"width_ratios": [1.2, 1]})
+    draw_fields(a, frame, first, last, COLORS["vrbfn_learned"])
+    a.set_title(f"{run.env}, seed {run.seed}: fields as drawn (white) and at update {max(snaps)}")
+    d = moved(first, last, h, w)
+    b.hist(d["centre"], bins=30, color=COLORS["vrbfn_learned"])
+    b.set_xlabel("distance a centre moved (pixels)")
+    b.set_ylabel("fields")
+    b.set_title(
+        f"median {np.median(d['centre']):.2f} px; widths x{np.exp(np.median(d['width'])):.2f}, "
+        f"colour widths x{np.exp(np.median(d['colour_width'])):.2f} (medians)",
+        fontsize=9,
+    )
+    b.grid(alpha=0.3)
+    return _save(fig, path)
+
+
 def build(runs: list[tables.Run], out: Path, policy: str = "greedy") -> list[Path]:
     out.mkdir(parents=True, exist_ok=True)
     suffix = "" if policy == "greedy" else f"_{policy}"
@@ -154,4 +231,9 @@ def build(runs: list[tables.Run], out: Path, policy: str = "greedy") -> list[Pat
         ),
         noise_curves(runs, out / "noise.png"),
     ]
+    if policy == "greedy":  # the fields do not depend on the policy tested
+        learned = [r for r in runs if r.method == "vrbfn_learned" and not r.label]
+        for env in sorted({r.env for r in learned}):
+            first = min((r for r in learned if r.env == env), key=lambda r: r.seed)
+            made.append(fields_figure(first, out / f"fields_{env}.png"))
     return [p for p in made if p is not None]
