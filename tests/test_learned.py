@@ -60,6 +60,18 @@ def test_learned_fields_stay_valid_whatever_their_free_values():
     np.testing.assert_allclose(np.asarray(m).sum(-1), 1.0, rtol=1e-5)
 
 
+@pytest.mark.parametrize("size", [32, 64, 128])
+def test_learned_trunk_is_eq_2_with_its_fields_masks_at_any_frame_size(size):
+    rbf = extract.init(jax.random.key(3), 40, 3)
+    params = {"params": {"fields": extract.to_free(rbf)}}
+    frames = jnp.asarray(np.random.default_rng(size).integers(0, 256, (2, size, size, 3), np.uint8))
+    got, aux = extract.LearnedVRBFN(40).apply(params, frames)
+    bound = extract.from_free(params["params"]["fields"])
+    want = extract.extract_reference(bound, extract.masks(bound, size, size), frames)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-6)
+    assert got.shape == (2, 40 * 3) and float(aux) == 0.0
+
+
 @pytest.mark.slow
 def test_fields_lr_0_keeps_them_and_trains_as_the_vrbfn_control(tmp_path):
     learned = T.train(_cfg(tmp_path, "--method", "vrbfn_learned", "--vrbfn.lr", "0"), quiet, False)

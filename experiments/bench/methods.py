@@ -1,8 +1,9 @@
 """Benchmark of every method's training pipeline on hgs, as a ratio to vrbfn in the same run.
 
-Each method of ``make exp`` (not ``random``, which does not train) is trained for a fixed number
-of steps in a scratch run directory, in the trainer's default mode, the methods alternated
-round by round so that this shared machine's drift falls on all of them alike. From the metrics
+Each method of ``make exp`` (not ``random``, which does not train), and vrbfn with its fields
+pruned at tau 0.01 (``vrbfn-prune0.01``), is trained for a fixed number of steps in a scratch
+run directory, in the trainer's default mode, the methods alternated round by round so that
+this shared machine's drift falls on all of them alike. From the metrics
 it reports end-to-end env-steps/s, the ratio to vrbfn, and the time split (simulation, acting,
 learning). Writes ``results/bench_methods.json``.
 
@@ -28,6 +29,11 @@ from vrbfn_jax import config as C
 from vrbfn_jax import resnet
 
 TARGETS = {"frozen": 0.5, "cnn": 0.4}  # the issue's floors, as ratios to vrbfn
+# Floors of single rows: learned fields (extracted forward and backward in every minibatch),
+# and fixed ones pruned at tau 0.01 before training (fewer fields, smaller heads).
+ROW_TARGETS = {"vrbfn_learned": 0.2, "vrbfn-prune0.01": 1.15}
+# Variants of a method, benchmarked as rows of their own: ``method-label`` -> its settings.
+VARIANTS = {"vrbfn-prune0.01": {"vrbfn.prune": 0.01}}
 
 
 def random_resnet_weights(path: Path, seed: int = 0) -> Path:
@@ -64,8 +70,14 @@ def random_resnet_weights(path: Path, seed: int = 0) -> Path:
     return path
 
 
-def method_config(method: str, env: str, steps: int, scratch: Path) -> C.TrainConfig:
+def method_config(row: str, env: str, steps: int, scratch: Path) -> C.TrainConfig:
+    """The config of a row: a method, or a variant of one (:data:`VARIANTS`)."""
+    method, _, label = row.partition("-")
     cfg = dataclasses.replace(C.defaults(method), env=env, steps=steps, eval_episodes=0)
+    for dotted, value in VARIANTS.get(row, {}).items():
+        section, field = dotted.split(".")
+        part = dataclasses.replace(getattr(cfg, section), **{field: value})
+        cfg = dataclasses.replace(cfg, label=label, **{section: part})
     if method == "auto":
         # Made in each run's scratch runs directory, before the timed loop.
         auto = dataclasses.replace(cfg.auto, frames=4096, epochs=1)
@@ -84,8 +96,8 @@ def main(argv=None):
     ap.add_argument(
         "--methods",
         nargs="+",
-        default=[m for m in C.METHODS if m != "random"],
-        choices=[m for m in C.METHODS if m != "random"],
+        default=[m for m in C.METHODS if m != "random"] + list(VARIANTS),
+        choices=[m for m in C.METHODS if m != "random"] + list(VARIANTS),
         help="vrbfn is always included: it is the baseline",
     )
     args = ap.parse_args(argv)
@@ -116,14 +128,14 @@ def main(argv=None):
         f"training pipeline per method on {args.env}, {cfgs['vrbfn'].num_envs} envs, "
         f"{args.rounds} x {args.steps:,} steps each"
     )
-    print(f"  {'method':<9} {'steps/s':>8} {'x vrbfn':>8} {'target':>7}   sim / act / learn")
+    print(f"  {'method':<15} {'steps/s':>8} {'x vrbfn':>8} {'target':>7}   sim / act / learn")
     for m, f in per.items():
         f["ratio_to_vrbfn"] = round(f["end_to_end_steps_per_s"] / base, 3)
-        floor = TARGETS["cnn"] if m in C.TRAINABLE else TARGETS["frozen"]
+        floor = ROW_TARGETS.get(m, TARGETS["cnn"] if m in C.TRAINABLE else TARGETS["frozen"])
         f["target_ratio"] = None if m == "vrbfn" else floor
         ts = f["time_share"]
         print(
-            f"  {m:<9} {f['end_to_end_steps_per_s']:8.0f} {f['ratio_to_vrbfn']:8.3f} "
+            f"  {m:<15} {f['end_to_end_steps_per_s']:8.0f} {f['ratio_to_vrbfn']:8.3f} "
             f"{'' if m == 'vrbfn' else f'>= {floor}':>7}   "
             f"{100 * ts['simulation']:.0f} / {100 * ts['acting']:.0f} / "
             f"{100 * ts['learning']:.0f} %"

@@ -5,9 +5,10 @@ tested on 128 x 128 and 256 x 256 frames.
 
 Takes ``experiments.train``'s flags (they locate the run and must match its config). Only the
 extractors whose output does not depend on the frame size can take another: VRBFN, whose fields
-live on the unit square (the run's own fields, their masks recomputed at the new size), and
-RESNet (global average pooling). Each size is rendered large enough for it (ViZDoom: 320 x 240
-up to 128, 640 x 480 above; PyBullet renders at the size itself) and tested on
+live on the unit square (the run's own fields, their masks recomputed at the new size; learned
+fields recompute theirs at every call), and RESNet (global average pooling). Each size is
+rendered large enough for it (ViZDoom: 320 x 240 up to 128, 640 x 480 above; PyBullet renders
+at the size itself) and tested on
 ``--eval-episodes`` episodes (the eval seeds, the run's eval policy), beside the run's own size.
 Writes ``study_sizes.json`` into the run directory.
 """
@@ -23,7 +24,7 @@ from vrbfn_jax import evaluate as E
 from vrbfn_jax.evaluate import format_eval
 
 SIZES = (128, 256)
-SIZE_FREE = ("vrbfn", "resnet")
+SIZE_FREE = ("vrbfn", "vrbfn_learned", "resnet")
 
 
 def render_for(run: E.Trained, size: int) -> dict:
@@ -42,7 +43,7 @@ def fixed_at(run: E.Trained, method: str, size: int) -> dict:
     if method == "vrbfn":
         rbf = run.fixed["rbf"]
         return {"rbf": rbf, "masks": extract.masks(rbf, size, size)}
-    return run.fixed  # resnet: the same weights at any size
+    return run.fixed  # resnet: the same weights at any size; vrbfn_learned: masks per call
 
 
 def study(cfg: C.TrainConfig, sizes, log=print) -> dict:
