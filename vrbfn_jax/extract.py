@@ -533,6 +533,23 @@ def from_free(free: dict) -> RBFParams:
     )
 
 
+def _moments_gemm(m: jax.Array, images: jax.Array) -> jax.Array:
+    """``_extract``'s masked moments as one plain GEMM, ``[B*2C, P] x [N, P]^T`` on channel-major
+    frames: the learned fields' path, which runs forward and backward in every minibatch of the
+    loss (on 2 cores about 1.4x faster there than ``_extract``'s einsum, whose floats the fixed
+    runs keep). uint8 frames stay integers (exact in float32, squares too) and the 1/255 goes on
+    the moments, as in the tiled path. Returns [B, N, 2C]."""
+    b, h, w, c = images.shape
+    u = images.reshape(b, h * w, c).transpose(0, 2, 1).astype(jnp.float32)  # [B, C, P]
+    s = jnp.concatenate([u, u * u], axis=1).reshape(b * 2 * c, h * w)
+    moments = jax.lax.dot_general(
+        s, m, (((1,), (1,)), ((), ())), precision=jax.lax.Precision.HIGHEST
+    ).reshape(b, 2 * c, -1)
+    if images.dtype == jnp.uint8:
+        moments = moments * jnp.repeat(jnp.float32([1 / 255, 1 / 255**2]), c)[None, :, None]
+    return moments.transpose(0, 2, 1)
+
+
 class LearnedVRBFN(nn.Module):
     """VRBFN whose fields are trained: ``frames [B, H, W, C] -> (features f32[B, N*C], 0)``.
 
@@ -566,7 +583,11 @@ class LearnedVRBFN(nn.Module):
             ),
         )
         rbf = from_free(free)
-        return _extract(rbf, _masks(rbf, height=h, width=w), frames), jnp.zeros((), jnp.float32)
+        lead = frames.shape[:-3]
+        m = _masks(rbf, height=h, width=w)
+        moments = _moments_gemm(m, frames.reshape(-1, h, w, c))
+        feats = _activations(rbf, moments).reshape(*lead, -1)
+        return feats, jnp.zeros((), jnp.float32)
 
 
 # ----------------------------------------------------------------------------------------------
