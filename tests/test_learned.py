@@ -7,6 +7,7 @@ settings (to float32 rounding); pruning keeps exactly the fields whose peak reac
 frames of training seeds only; redrawing replaces only the dark ones, from the seed's key."""
 
 import json
+import subprocess
 
 import chex
 import jax
@@ -15,7 +16,7 @@ import numpy as np
 import pytest
 
 from experiments import train as cli
-from tests.conftest import SMALL, final_params, numbers, quiet, run_cli
+from tests.conftest import ROOT, SMALL, final_params, numbers, quiet, run_cli
 from vrbfn_jax import agent as A
 from vrbfn_jax import config as C
 from vrbfn_jax import dark, evaluate, extract, rundir
@@ -208,3 +209,26 @@ def test_bad_field_settings_exit_2_with_one_line(args, match, capsys):
     assert match in err
     assert len(err.strip().splitlines()) == 1, err
     assert "Traceback" not in err
+
+
+@pytest.mark.parametrize(
+    "var, flag, label",
+    [
+        ("PRUNE", "--vrbfn.prune 0.01", "prune0.01"),
+        ("REGENERATE", "--vrbfn.regenerate 0.2", "regenerate0.2"),
+    ],
+)
+def test_make_exp_passes_the_dark_field_settings_with_a_label_of_their_own(var, flag, label):
+    value = flag.split()[1]
+    out = subprocess.run(
+        ["make", "-n", "exp", f"{var}={value}"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    assert flag in out and f'--label "{label}"' in out
+    plain = subprocess.run(
+        ["make", "-n", "exp"], cwd=ROOT, capture_output=True, text=True, check=True
+    ).stdout
+    assert '--label ""' in plain and "--vrbfn.prune 0 " in plain

@@ -24,6 +24,7 @@ Writes ``study_sparsity.json`` into the run directory (with the command, commit 
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import time
 
@@ -80,8 +81,11 @@ def prune(state, dead: np.ndarray):
 
 
 def extractor(cfg: C.TrainConfig, run: E.Trained, seed: int, obs_shape) -> dict:
-    """The frozen extractor that ``agent.build`` draws for PPO seed ``seed``."""
-    return run.agent.method.init(A.keys(seed)[0], obs_shape).fixed
+    """The frozen extractor that ``agent.build`` draws for PPO seed ``seed``, as drawn: the
+    share of a random draw, whatever the run pruned or redrew."""
+    as_drawn = dataclasses.replace(cfg.vrbfn, prune=0.0, regenerate=0.0)
+    method = A.make_method(dataclasses.replace(cfg, vrbfn=as_drawn))
+    return method.init(A.keys(seed)[0], obs_shape).fixed
 
 
 def study(cfg: C.TrainConfig, n_frames: int, taus, log=print) -> dict:
