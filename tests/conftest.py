@@ -147,6 +147,24 @@ def run_cli(args, tmp, env_extra=None, new_session=False):
         return subprocess.CompletedProcess(proc.args, proc.returncode, out.read(), err.read())
 
 
+def killed_and_resumed(args: list[str], tmp) -> tuple[Path, Path, C.TrainConfig]:
+    """The CLI run of ``args`` twice: whole under ``tmp/a``, and under ``tmp/b`` killed (SIGKILL)
+    at update 3, then resumed from its checkpoint at update 2. Returns both run directories and
+    the config (without ``--runs``' value mattering)."""
+    runs_a, runs_b = str(Path(tmp) / "a"), str(Path(tmp) / "b")
+    assert run_cli([*args, "--runs", runs_a], tmp).returncode == 0
+    killed = run_cli([*args, "--runs", runs_b], tmp, {"VRBFN_FAULT": "kill@3"})
+    assert killed.returncode == -9
+    resumed = run_cli([*args, "--runs", runs_b], tmp)
+    assert resumed.returncode == 0, resumed.stderr
+    assert "resuming from the checkpoint at update 2" in resumed.stdout
+    from experiments import train as cli
+
+    cfg = cli.parse([*args, "--runs", runs_a])
+    path_b = rundir.run_path(cli.parse([*args, "--runs", runs_b]))
+    return rundir.run_path(cfg), path_b, cfg
+
+
 def restore_last(path: Path, cfg: C.TrainConfig):
     """A freshly built agent, and the tree and counters of the run's last checkpoint."""
     agent = A.build(C.resolve(cfg))

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from experiments import train as cli
-from tests.conftest import ROOT, SMALL, final_params, numbers, quiet, run_cli
+from tests.conftest import ROOT, SMALL, final_params, killed_and_resumed, numbers, quiet
 from vrbfn_jax import agent as A
 from vrbfn_jax import config as C
 from vrbfn_jax import dark, evaluate, extract, rundir
@@ -96,15 +96,7 @@ def test_fields_lr_0_keeps_them_and_trains_as_the_vrbfn_control(tmp_path):
 @pytest.mark.slow
 def test_learned_fields_move_are_snapshotted_and_resume_bit_identically(tmp_path):
     args = [*EIGHT, "--method", "vrbfn_learned", "--vrbfn.lr", "0.01", "--num-workers", "1"]
-    runs_a, runs_b = str(tmp_path / "a"), str(tmp_path / "b")
-    assert run_cli([*args, "--runs", runs_a], tmp_path).returncode == 0
-    killed = run_cli([*args, "--runs", runs_b], tmp_path, {"VRBFN_FAULT": "kill@3"})
-    assert killed.returncode == -9
-    resumed = run_cli([*args, "--runs", runs_b], tmp_path)
-    assert resumed.returncode == 0, resumed.stderr
-    assert "resuming from the checkpoint at update 2" in resumed.stdout
-    cfg = cli.parse([*args, "--runs", runs_a])
-    pa, pb = (rundir.run_path(cli.parse([*args, "--runs", r])) for r in (runs_a, runs_b))
+    pa, pb, cfg = killed_and_resumed(args, tmp_path)
     (state_a, meta_a), (state_b, meta_b) = final_params(pa, cfg), final_params(pb, cfg)
     chex.assert_trees_all_equal(state_a, state_b)
     assert meta_a == meta_b

@@ -4,7 +4,6 @@ the real pipeline at a tiny budget."""
 
 import dataclasses
 import json
-from pathlib import Path
 
 import chex
 import jax
@@ -13,7 +12,15 @@ import numpy as np
 import pytest
 
 from experiments import train as cli
-from tests.conftest import SMALL, final_params, numbers, quiet, restore_last, run_cli
+from tests.conftest import (
+    SMALL,
+    final_params,
+    killed_and_resumed,
+    numbers,
+    quiet,
+    restore_last,
+    run_cli,
+)
 from vrbfn_jax import agent as A
 from vrbfn_jax import cnn, ppo, pretrain, resnet, rundir
 from vrbfn_jax import config as C
@@ -296,19 +303,11 @@ def test_random_method_writes_config_and_eval_only(tmp_path):
 @pytest.mark.parametrize("method", ["cnn", "cnn_rdm"])
 def test_sigkill_then_resume_is_bit_identical_per_method(tmp_path, method):
     args = [*SMALL, "--eval-episodes", "0", "--num-workers", "1", "--method", method]
-    runs_a, runs_b = str(tmp_path / "a"), str(tmp_path / "b")
-    assert run_cli([*args, "--runs", runs_a], tmp_path).returncode == 0
-    killed = run_cli([*args, "--runs", runs_b], tmp_path, {"VRBFN_FAULT": "kill@3"})
-    assert killed.returncode == -9
-    resumed = run_cli([*args, "--runs", runs_b], tmp_path)
-    assert resumed.returncode == 0, resumed.stderr
-    assert "resuming from the checkpoint at update 2" in resumed.stdout
-    cfg = cli.parse([*args, "--runs", runs_a])
-    path = lambda r: Path(r).resolve() / "hgs" / method / "seed0"
-    (state_a, meta_a), (state_b, meta_b) = (final_params(path(r), cfg) for r in (runs_a, runs_b))
+    path_a, path_b, cfg = killed_and_resumed(args, tmp_path)
+    (state_a, meta_a), (state_b, meta_b) = (final_params(p, cfg) for p in (path_a, path_b))
     chex.assert_trees_all_equal(state_a, state_b)
     assert meta_a == meta_b
-    assert numbers(rundir.read_metrics(path(runs_a))) == numbers(rundir.read_metrics(path(runs_b)))
+    assert numbers(rundir.read_metrics(path_a)) == numbers(rundir.read_metrics(path_b))
 
 
 # -- auto's pretraining ----------------------------------------------------------------------
