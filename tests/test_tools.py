@@ -40,3 +40,23 @@ def test_compare_runs_ignores_the_timing_columns_and_finds_a_changed_loss(tmp_pa
     assert compare_runs.main([str(tmp_path / "old"), str(tmp_path / "bad")]) == 1
     assert "DIFFERENT" in capsys.readouterr().out
     assert compare_runs.main([str(tmp_path / "old"), str(tmp_path / "missing")]) == 1
+
+
+def test_curves_gives_the_tail_mean_of_the_training_returns(tmp_path, capsys):
+    from experiments.tools import curves
+
+    rows = [
+        {"update": u, "env_steps": 64 * u, "native_return_mean": v, "return_mean": v / 10}
+        for u, v in enumerate([1.0, 2.0, float("nan"), 4.0, 6.0, 8.0, 10.0, 12.0], start=1)
+    ]
+    _run(tmp_path / "runs", rows)
+    out = tmp_path / "out"
+    assert curves.main([str(tmp_path / "runs"), "--out", str(out)]) == 0
+    got = json.loads((out / "curves.json").read_text())
+    (run,) = got["runs"]
+    assert run["tail_updates"] == 2 and run["tail_native_return_mean"] == 11.0  # 10 and 12
+    assert run["tail_return_mean"] == 1.1 and "record" in got
+    assert (out / "curves.png").exists()
+    assert curves.main([str(tmp_path / "runs"), "--out", str(out), "--tail", "0"]) == 2
+    assert curves.main([str(tmp_path / "none"), "--out", str(out)]) == 2
+    assert "no run directory" in capsys.readouterr().err
