@@ -59,8 +59,8 @@ class PPOConfig:
     vf_coef: float = 0.5
     """Value-loss coefficient (CleanRL; the PPO paper uses 1 with a shared trunk)."""
     max_grad_norm: float = 0.5
-    """Global-norm gradient clipping over actor and critic together (OpenAI baselines), and a
-    trainable encoder trained at the heads' rate."""
+    """Global-norm gradient clipping over actor and critic together (OpenAI baselines), with a
+    trainable encoder's gradient when it trains at their rate (one of its own is left out)."""
     clip_value: bool = False
     """Clip the value update like the policy (baselines' trick; off: Andrychowicz et al. 2021)."""
     norm_adv: bool = True
