@@ -167,6 +167,13 @@ def test_dark_fields_are_measured_on_training_seeds_only(tmp_path, monkeypatch):
     assert agent.acting.inputs.shape == (len(kept) * 3,)  # heads on the fields kept
     again = A.build(C.resolve(cfg))  # a resumed run draws the same
     chex.assert_trees_all_equal(again.fixed, agent.fixed)
+    # Learned fields start from the same pruned draw.
+    learned = A.build(
+        C.resolve(_cfg(tmp_path, "--vrbfn.prune", "0.01", "--method", "vrbfn_learned"))
+    )
+    assert learned.report == agent.report
+    start = extract.from_free(learned.state.params.trunk["params"]["fields"])
+    np.testing.assert_array_equal(start.mu_xy, agent.fixed["rbf"].mu_xy)
 
 
 @pytest.mark.slow

@@ -555,9 +555,9 @@ class LearnedVRBFN(nn.Module):
 
     The trainable trunk of ``METHOD=vrbfn_learned`` (the interface of ``ppo``'s trunks: latent
     and an auxiliary loss, here none). Its one parameter, ``"fields"``, is the :func:`to_free`
-    dict; every call rebuilds the masks from it (:func:`from_free`) for the frames' size, so
-    acting and the loss always see the current fields, and the gradient reaches the centres and
-    widths through the masks as well as through Eq. 2. Flax's ``init`` draws the fields as
+    dict (of any number of fields); every call rebuilds the masks from it (:func:`from_free`)
+    for the frames' size, so acting and the loss always see the current fields, and the
+    gradient reaches the centres and widths through the masks as well as through Eq. 2. Flax's ``init`` draws the fields as
     :func:`init`; a run starts instead from the draw of its frozen ``vrbfn`` twin
     (``{"params": {"fields": to_free(rbf)}}``).
     """
@@ -570,18 +570,19 @@ class LearnedVRBFN(nn.Module):
     @nn.compact
     def __call__(self, frames: jax.Array) -> tuple[jax.Array, jax.Array]:
         h, w, c = frames.shape[-3:]
-        free = self.param(
-            "fields",
-            lambda rng: to_free(
-                init(
-                    rng,
-                    self.num_fields,
-                    c,
-                    sigma_xy_range=self.sigma_xy_range,
-                    sigma_z=self.sigma_z,
-                )
-            ),
-        )
+        if self.has_variable("params", "fields"):
+            # Given fields of any count (a pruned draw has fewer than num_fields): Flax's
+            # ``param`` would hold them to the initializer's shape.
+            free = self.get_variable("params", "fields")
+        else:
+            draw = init(
+                self.make_rng("params"),
+                self.num_fields,
+                c,
+                sigma_xy_range=self.sigma_xy_range,
+                sigma_z=self.sigma_z,
+            )
+            free = self.param("fields", lambda rng: to_free(draw))
         rbf = from_free(free)
         lead = frames.shape[:-3]
         m = _masks(rbf, height=h, width=w)
