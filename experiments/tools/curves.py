@@ -37,7 +37,9 @@ def summary(path: Path, tail: float) -> dict:
         "config": {"method": cfg["method"], "label": cfg.get("label", ""), "vrbfn": cfg["vrbfn"]},
     }
     for key in ("native_return_mean", "return_mean"):
-        out[f"tail_{key}"] = round(float(np.nanmean(_series(rows[-k:], key))), 4)
+        tail = _series(rows[-k:], key)
+        ok = tail[np.isfinite(tail)]
+        out[f"tail_{key}"] = round(float(ok.mean()), 4) if ok.size else None  # no episode ended
     return out
 
 
@@ -86,7 +88,7 @@ def main(argv=None) -> int:
     for r in runs:
         print(
             f"{r['run']:<40} last {r['tail_updates']} of {r['updates']} updates: "
-            f"native {r['tail_native_return_mean']:.2f}, paper {r['tail_return_mean']:.3f}"
+            f"native {r['tail_native_return_mean']}, paper {r['tail_return_mean']}"
         )
     body = {"tail": args.tail, "runs": runs}
     print(f"wrote {record.write_json(args.out / 'curves.json', body, stamp)}")
