@@ -164,8 +164,8 @@ else:
 #
 # `fields.npz` keeps the run's fields as drawn and, for `vrbfn_learned`, after every 1/20 of
 # the updates. Drawn over a frame of the task: each field's centre and one-sigma ellipse as
-# drawn (white, dashed) and at the end (pink), a line from where each centre started to where
-# it ended; then the snapshots as an animation, `fields_over_training.gif` in the run directory.
+# drawn (white) and at the end (pink), an arrow from where each centre started to where it
+# ended; then the snapshots as an animation, `fields_over_training.gif` in the run directory.
 # Fixed VRBFN has one snapshot: its fields as drawn (pruned or redrawn, if the run asked).
 
 # %%
@@ -176,13 +176,13 @@ snaps = rundir.read_fields(run.path)
 if snaps:
     ups = sorted(snaps)
     first, last = snaps[ups[0]], snaps[ups[-1]]
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4.6))
-    figures.draw_fields(axes[0], frames[0], first, last if len(ups) > 1 else None)
-    axes[0].set_title(f"as drawn and at update {ups[-1]}", fontsize=9)
-    d = figures.moved(first, last, *frames.shape[1:3])
-    axes[1].hist(d["centre"], bins=30, color="C6")
-    axes[1].set_xlabel("distance a centre moved (pixels)")
-    axes[1].set_ylabel("fields")
+    fig, axes = plt.subplots(1, 3, figsize=(13, 4.4))
+    figures.draw_fields(axes[0], frames[0], first, "w")
+    axes[0].set_title("as drawn", fontsize=9)
+    figures.draw_fields(axes[1], frames[0], last, "C6")
+    axes[1].set_title(f"at update {ups[-1]}", fontsize=9)
+    figures.draw_fields(axes[2], frames[0], last, "C6", start=first)
+    axes[2].set_title("where each centre went", fontsize=9)
     fig.tight_layout()
     show(fig)
     if len(ups) > 1:
@@ -190,7 +190,7 @@ if snaps:
 
         def draw_snapshot(i):
             ax.clear()
-            figures.draw_fields(ax, frames[0], first, snaps[ups[i]])
+            figures.draw_fields(ax, frames[0], snaps[ups[i]], "C6")
             ax.set_title(f"update {ups[i]}", fontsize=9)
 
         gif = run.path / "fields_over_training.gif"

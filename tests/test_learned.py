@@ -37,8 +37,8 @@ def test_learned_fields_start_from_the_vrbfn_draw_of_the_same_seed():
     fixed = A.build(plan("vrbfn")).fixed["rbf"]
     learned = A.build(plan("vrbfn_learned"))
     rbf = extract.from_free(learned.state.params.trunk["params"]["fields"])
-    np.testing.assert_array_equal(rbf.mu_xy, fixed.mu_xy)
-    np.testing.assert_array_equal(rbf.mu_z, fixed.mu_z)
+    np.testing.assert_allclose(rbf.mu_xy, fixed.mu_xy, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(rbf.mu_z, fixed.mu_z, rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(rbf.sigma_xy, fixed.sigma_xy, rtol=1e-6)
     np.testing.assert_allclose(rbf.sigma_z, fixed.sigma_z, rtol=1e-6)
     assert learned.acting.inputs.dtype == jnp.uint8  # the rollout stores frames
@@ -47,14 +47,17 @@ def test_learned_fields_start_from_the_vrbfn_draw_of_the_same_seed():
 
 def test_learned_fields_stay_valid_whatever_their_free_values():
     free = {
-        "mu_xy": jnp.float32([[-0.5, 1.7]]),
+        "logit_mu_xy": jnp.float32([[-50.0, 40.0]]),
         "log_sigma_xy": jnp.float32([[-30.0, 3.0]]),
-        "mu_z": jnp.float32([[2.0, -1.0, 0.5]]),
+        "logit_mu_z": jnp.float32([[20.0, -1.0, 0.5]]),
         "log_sigma_z": jnp.float32([[-2.3, 0.0, 1.0]]),
     }
     rbf = extract.from_free(free)
     assert float(rbf.mu_xy.min()) >= 0 and float(rbf.mu_xy.max()) <= 1
     assert float(rbf.mu_z.min()) >= 0 and float(rbf.mu_z.max()) <= 1
+    # A centre far past an edge still has a gradient to come back by (no clamp).
+    g = jax.grad(lambda f: extract.from_free(f).mu_xy[0, 0])(free)["logit_mu_xy"]
+    assert float(g[0, 0]) > 0
     assert float(rbf.sigma_xy.min()) > 0 and float(rbf.sigma_z.min()) > 0
     m = extract.masks(rbf, 16, 16)
     assert np.isfinite(np.asarray(m)).all()
@@ -173,7 +176,7 @@ def test_dark_fields_are_measured_on_training_seeds_only(tmp_path, monkeypatch):
     )
     assert learned.report == agent.report
     start = extract.from_free(learned.state.params.trunk["params"]["fields"])
-    np.testing.assert_array_equal(start.mu_xy, agent.fixed["rbf"].mu_xy)
+    np.testing.assert_allclose(start.mu_xy, agent.fixed["rbf"].mu_xy, rtol=1e-6, atol=1e-6)
 
 
 @pytest.mark.slow

@@ -508,27 +508,41 @@ class VRBFN(nn.Module):
         return extract(rbf.value, m.value, images)
 
 
+# Centres at exactly 0 or 1 (a uniform draw can give 0) have no finite logit: they start this
+# close to the edge instead.
+_LOGIT_EDGE = 1e-6
+
+
 def to_free(params: RBFParams) -> dict:
-    """The unconstrained form that an optimiser trains: centres as they are, widths as logs.
+    """The unconstrained form that an optimiser trains: centres and colour centres as logits,
+    widths as logs.
 
     Returns:
-      ``{"mu_xy": [N, 2], "log_sigma_xy": [N, 2], "mu_z": [N, C], "log_sigma_z": [N, C]}``.
+      ``{"logit_mu_xy": [N, 2], "log_sigma_xy": [N, 2], "logit_mu_z": [N, C],
+      "log_sigma_z": [N, C]}``.
     """
+
+    def logit(a):
+        a = jnp.clip(jnp.asarray(a, jnp.float32), _LOGIT_EDGE, 1.0 - _LOGIT_EDGE)
+        return jnp.log(a) - jnp.log1p(-a)
+
     return {
-        "mu_xy": jnp.asarray(params.mu_xy, jnp.float32),
+        "logit_mu_xy": logit(params.mu_xy),
         "log_sigma_xy": jnp.log(jnp.asarray(params.sigma_xy, jnp.float32)),
-        "mu_z": jnp.asarray(params.mu_z, jnp.float32),
+        "logit_mu_z": logit(params.mu_z),
         "log_sigma_z": jnp.log(jnp.asarray(params.sigma_z, jnp.float32)),
     }
 
 
 def from_free(free: dict) -> RBFParams:
-    """The :class:`RBFParams` of a :func:`to_free` dict, valid whatever its values: widths are
-    ``exp`` of their logs (> 0), centres and colour centres clamped to [0, 1]."""
+    """The :class:`RBFParams` of a :func:`to_free` dict, valid whatever its values: centres and
+    colour centres are sigmoids of their logits, in (0, 1), widths ``exp`` of their logs. A
+    sigmoid rather than a clamp: a clamped centre pushed past an edge has no gradient left to
+    bring it back (a third of the fields ended stuck on the image's border so, on hgs)."""
     return RBFParams(
-        mu_xy=jnp.clip(free["mu_xy"], 0.0, 1.0),
+        mu_xy=jax.nn.sigmoid(free["logit_mu_xy"]),
         sigma_xy=jnp.exp(free["log_sigma_xy"]),
-        mu_z=jnp.clip(free["mu_z"], 0.0, 1.0),
+        mu_z=jax.nn.sigmoid(free["logit_mu_z"]),
         sigma_z=jnp.exp(free["log_sigma_z"]),
     )
 
@@ -557,9 +571,9 @@ class LearnedVRBFN(nn.Module):
     and an auxiliary loss, here none). Its one parameter, ``"fields"``, is the :func:`to_free`
     dict (of any number of fields); every call rebuilds the masks from it (:func:`from_free`)
     for the frames' size, so acting and the loss always see the current fields, and the
-    gradient reaches the centres and widths through the masks as well as through Eq. 2. Flax's ``init`` draws the fields as
-    :func:`init`; a run starts instead from the draw of its frozen ``vrbfn`` twin
-    (``{"params": {"fields": to_free(rbf)}}``).
+    gradient reaches the centres and widths through the masks as well as through Eq. 2.
+    Flax's ``init`` draws the fields as :func:`init`; a run starts instead from the draw of its
+    frozen ``vrbfn`` twin (``{"params": {"fields": to_free(rbf)}}``).
     """
 
     num_fields: int = 334

@@ -154,27 +154,35 @@ def task_frame(cfg: dict) -> np.ndarray:
     return dark.random_frames(plan, [seed, 0, 0], 1, np.random.default_rng(seed))[0]
 
 
-def draw_fields(ax, frame: np.ndarray, start, end=None, color: str = "C6") -> None:
-    """``start`` (``extract.RBFParams``) over ``frame``: each field's centre and one-sigma
-    ellipse, white and dashed; with ``end``, the fields there in ``color`` and a line from each
-    centre's start to its end."""
+def draw_fields(ax, frame: np.ndarray, rbf, color: str = "C6", start=None) -> None:
+    """``rbf`` (``extract.RBFParams``) over ``frame``: each field's centre and one-sigma ellipse
+    in ``color``; with ``start``, instead an arrow from each centre's place in ``start`` to its
+    place in ``rbf``."""
     from matplotlib.patches import Ellipse
 
     from vrbfn_jax import extract
 
     h, w = frame.shape[:2]
     ax.imshow(frame, extent=(-0.5, w - 0.5, h - 0.5, -0.5))
-    for rbf, style_ in ((start, {"ec": "w", "ls": "--", "lw": 0.5}), (end, {"ec": color})):
-        if rbf is None:
-            continue
-        centres, sizes = extract.field_geometry(rbf, h, w)
+    centres, sizes = extract.field_geometry(rbf, h, w)
+    if start is None:
         for (cx, cy), (sx, sy) in zip(centres, sizes, strict=True):
-            ax.add_patch(Ellipse((cx, cy), 2 * sx, 2 * sy, fill=False, alpha=0.6, **style_))
-    if end is not None:
-        a, b = extract.field_geometry(start, h, w)[0], extract.field_geometry(end, h, w)[0]
-        for (x0, y0), (x1, y1) in zip(a, b, strict=True):
-            ax.plot([x0, x1], [y0, y1], color=color, lw=0.6)
-        ax.scatter(b[:, 0], b[:, 1], s=3, color=color)
+            ax.add_patch(Ellipse((cx, cy), 2 * sx, 2 * sy, fill=False, ec=color, lw=0.5, alpha=0.6))
+        ax.scatter(centres[:, 0], centres[:, 1], s=2, color=color)
+    else:
+        a = extract.field_geometry(start, h, w)[0]
+        d = centres - a
+        ax.quiver(
+            a[:, 0],
+            a[:, 1],
+            d[:, 0],
+            d[:, 1],
+            color=color,
+            angles="xy",
+            scale_units="xy",
+            scale=1,
+            width=0.004,
+        )
     ax.set_xlim(-0.5, w - 0.5)
     ax.set_ylim(h - 0.5, -0.5)
     ax.set_xticks([])
@@ -203,20 +211,25 @@ def fields_figure(run: tables.Run, path: Path) -> Path | None:
     first, last = snaps[min(snaps)], snaps[max(snaps)]
     frame = task_frame(rundir.read_config(run.path))
     h, w = frame.shape[:2]
-    plt = _plt()
-    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4.6), gridspec_kw={"width_ratios": [1.2, 1]})
-    draw_fields(a, frame, first, last, COLORS["vrbfn_learned"])
-    a.set_title(f"{run.env}, seed {run.seed}: fields as drawn (white) and at update {max(snaps)}")
+    color = COLORS["vrbfn_learned"]
+    fig, axes = _plt().subplots(1, 4, figsize=(16, 4.3))
+    draw_fields(axes[0], frame, first, "w")
+    axes[0].set_title("as drawn (the vrbfn of this seed)", fontsize=9)
+    draw_fields(axes[1], frame, last, color)
+    axes[1].set_title(f"at update {max(snaps)}", fontsize=9)
+    draw_fields(axes[2], frame, last, color, start=first)
+    axes[2].set_title("where each centre went", fontsize=9)
     d = moved(first, last, h, w)
-    b.hist(d["centre"], bins=30, color=COLORS["vrbfn_learned"])
-    b.set_xlabel("distance a centre moved (pixels)")
-    b.set_ylabel("fields")
-    b.set_title(
-        f"median {np.median(d['centre']):.2f} px; widths x{np.exp(np.median(d['width'])):.2f}, "
+    axes[3].hist(d["centre"], bins=30, color=color)
+    axes[3].set_xlabel("distance a centre moved (pixels)")
+    axes[3].set_ylabel("fields")
+    axes[3].set_title(
+        f"median {np.median(d['centre']):.1f} px; widths x{np.exp(np.median(d['width'])):.2f}, "
         f"colour widths x{np.exp(np.median(d['colour_width'])):.2f} (medians)",
         fontsize=9,
     )
-    b.grid(alpha=0.3)
+    axes[3].grid(alpha=0.3)
+    fig.suptitle(f"{run.env}, seed {run.seed}: vrbfn_learned's receptive fields")
     return _save(fig, path)
 
 
