@@ -5,7 +5,8 @@
 For every run directory under RUNS (``<env>/<method>[-<label>]/seed<k>/`` with a metrics.csv)
 it gives the mean over the last ``--tail`` share of its updates of the training episodes'
 native and paper returns (``metrics.csv``: the rollouts' own episodes, never a test episode),
-and draws the curves (``curves.png``, a running mean over 5 % of the updates). Writes
+and draws the curves (``curves.png``, a running mean over 5 % of the updates); for a run whose
+fields moved (``fields.npz``), how far and how many ended on the image's border. Writes
 ``curves.json`` with its record into ``--out``.
 """
 
@@ -40,7 +41,24 @@ def summary(path: Path, tail: float) -> dict:
         tail = _series(rows[-k:], key)
         ok = tail[np.isfinite(tail)]
         out[f"tail_{key}"] = round(float(ok.mean()), 4) if ok.size else None  # no episode ended
+    snaps = rundir.read_fields(path)
+    if len(snaps) > 1:
+        out["fields"] = _fields_moved(snaps[min(snaps)], snaps[max(snaps)], cfg["obs_size"])
     return out
+
+
+def _fields_moved(first, last, size: int) -> dict:
+    """How the fields ended against how they were drawn: the median distance a centre moved
+    (pixels), and how many fields end with a centre on the image's border (within 1e-6 of 0
+    or 1 in either coordinate, where a clamped centre stops)."""
+    a, b = np.asarray(first.mu_xy), np.asarray(last.mu_xy)
+    border = ((b <= 1e-6) | (b >= 1 - 1e-6)).any(axis=1)
+    return {
+        "count": int(len(b)),
+        "median_centre_move_px": round(float(np.median(np.hypot(*((b - a) * size).T))), 3),
+        "on_border_at_end": int(border.sum()),
+        "median_width_ratio": round(float(np.median(last.sigma_xy / first.sigma_xy)), 4),
+    }
 
 
 def plot(paths: list[Path], out: Path) -> Path:
