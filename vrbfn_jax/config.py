@@ -43,10 +43,12 @@ class VRBFNConfig:
     (``extract.extract_tiled``): the same features to float32 rounding, faster when acting on
     a few frames per core (``--actors``). It must divide obs_size. Floats differ from 0, so a
     run does not repeat a tile=0 run bit for bit. vrbfn only: learned fields move off tiles."""
-    lr: float = 1e-3
-    """vrbfn_learned: Adam learning rate of the fields (centres, log widths, colour centres and
-    log colour widths), annealed as PPO's if ppo.anneal_lr. The fields' gradient is kept out of
-    the heads' global-norm clipping. 0 leaves the fields as drawn."""
+    lr: float = 1e-2
+    """vrbfn_learned: Adam learning rate of the fields (centre logits, log widths, colour-centre
+    logits and log colour widths), annealed as PPO's if ppo.anneal_lr. The fields' gradient is
+    kept out of the heads' global-norm clipping. 0 leaves the fields as drawn. 1e-2 had the
+    best training curve of 1e-3, 3e-3 and 1e-2 (hgs, seed 100, 200k steps; no test episodes:
+    results/learned/README.md)."""
     prune: float = 0.0
     """tau > 0: before training, drop the fields whose largest activation over 1000
     random-action frames of training seeds is below tau (``vrbfn_jax.dark``); the heads are
