@@ -234,3 +234,14 @@ def test_make_exp_passes_the_dark_field_settings_with_a_label_of_their_own(var, 
         ["make", "-n", "exp"], cwd=ROOT, capture_output=True, text=True, check=True
     ).stdout
     assert '--label ""' in plain and "--vrbfn.prune 0 " in plain
+
+
+def test_the_fields_rate_is_compared_only_for_learned_fields():
+    fixed = C.to_dict(C.defaults("vrbfn"))
+    fixed["vrbfn"]["lr"] = 0.001  # saved under another default: the fixed run does not read it
+    assert C.differences(fixed, C.to_dict(C.defaults("vrbfn"))) == []
+    learned = C.to_dict(C.defaults("vrbfn_learned"))
+    learned["vrbfn"]["lr"] = 0.001
+    assert C.differences(learned, C.to_dict(C.defaults("vrbfn_learned"))) == [
+        f"vrbfn.lr: 0.001 -> {C.VRBFNConfig.lr!r}"
+    ]

@@ -407,19 +407,30 @@ SECTIONS |= {"cnn_rdm": "cnn"}
 SECTIONS |= {"auto": "auto", "resnet": "resnet", "random": None}
 
 
-def differences(saved: dict, current: dict, prefix: str = "") -> list[str]:
+# Fields of a section that only some of its methods read: the others' runs are not refused for
+# them (a fixed vrbfn run does not depend on the fields' learning rate, nor on its default).
+ONLY_FOR = {"vrbfn.lr": ("vrbfn_learned",)}
+
+
+def differences(saved: dict, current: dict, prefix: str = "", method: str | None = None):
     """The fields (dotted names) whose values differ between two config dicts. At the top level
-    of a run's config, the method sections other than the method's own are not compared."""
+    of a run's config, the method sections other than the method's own are not compared, nor
+    the fields of its own that the method does not read (:data:`ONLY_FOR`)."""
     out = []
     unused = set()
-    if not prefix and current.get("method") in SECTIONS:
-        unused = set(SECTIONS.values()) - {SECTIONS[current["method"]], None}
+    if not prefix:
+        method = current.get("method")
+        if method in SECTIONS:
+            unused = set(SECTIONS.values()) - {SECTIONS[method], None}
     for key in sorted(set(saved) | set(current)):
+        name = prefix + key
         if not prefix and (key in NOT_COMPARED or key in unused):
             continue
-        a, b = saved.get(key, ADDED.get(prefix + key)), current.get(key)
+        if name in ONLY_FOR and method not in ONLY_FOR[name]:
+            continue
+        a, b = saved.get(key, ADDED.get(name)), current.get(key)
         if isinstance(a, dict) and isinstance(b, dict):
-            out += differences(a, b, f"{prefix}{key}.")
+            out += differences(a, b, f"{name}.", method)
         elif a != b:
-            out.append(f"{prefix}{key}: {a!r} -> {b!r}")
+            out.append(f"{name}: {a!r} -> {b!r}")
     return out
