@@ -261,6 +261,7 @@ def test_each_method_trains_and_evaluates(tmp_path, method):
     ev = json.loads((p / "eval.json").read_text())
     assert ev["episodes"] == 3 and ev["policy"] == "greedy"
     assert (p / "curve.png").exists()
+    assert not (p / "fields.npz").exists()  # no receptive fields to keep
     saved = rundir.read_config(p)
     assert saved["method"] == method
     # End-to-end methods take the Atari update size; frozen ones the pipeline's.

@@ -269,6 +269,8 @@ class _Fields:
             self.take(0, agent.state, agent.fixed)
 
     def take(self, done: int, state: ppo.TrainState, fixed: dict) -> None:
+        if self.fields is None:  # no receptive fields (the CNNs, auto, resnet)
+            return
         if done and not (self.every and (done % self.every == 0 or done == self.total)):
             return
         self.snaps[done] = bridge.to_host(self.fields(state.params.trunk, fixed))
