@@ -147,6 +147,17 @@ def run_cli(args, tmp, env_extra=None, new_session=False):
         return subprocess.CompletedProcess(proc.args, proc.returncode, out.read(), err.read())
 
 
+def exits_2_with_one_line(args: list[str], match: str, capsys) -> None:
+    """``experiments.train`` refuses ``args`` with exit status 2 and one line holding ``match``."""
+    from experiments import train as cli
+
+    assert cli.main(args) == 2
+    err = capsys.readouterr().err
+    assert match in err
+    assert len(err.strip().splitlines()) == 1, err
+    assert "Traceback" not in err
+
+
 def killed_and_resumed(args: list[str], tmp) -> tuple[Path, Path, C.TrainConfig]:
     """The CLI run of ``args`` twice: whole under ``tmp/a``, and under ``tmp/b`` killed (SIGKILL)
     at update 3, then resumed from its checkpoint at update 2. Returns both run directories and

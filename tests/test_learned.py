@@ -16,7 +16,15 @@ import numpy as np
 import pytest
 
 from experiments import train as cli
-from tests.conftest import ROOT, SMALL, final_params, killed_and_resumed, numbers, quiet
+from tests.conftest import (
+    ROOT,
+    SMALL,
+    exits_2_with_one_line,
+    final_params,
+    killed_and_resumed,
+    numbers,
+    quiet,
+)
 from vrbfn_jax import agent as A
 from vrbfn_jax import config as C
 from vrbfn_jax import dark, evaluate, extract, rundir
@@ -206,11 +214,7 @@ def test_pruned_and_redrawn_runs_record_their_fields(tmp_path):
     ],
 )
 def test_bad_field_settings_exit_2_with_one_line(args, match, capsys):
-    assert cli.main(args) == 2
-    err = capsys.readouterr().err
-    assert match in err
-    assert len(err.strip().splitlines()) == 1, err
-    assert "Traceback" not in err
+    exits_2_with_one_line(args, match, capsys)
 
 
 @pytest.mark.parametrize(

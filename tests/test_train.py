@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from experiments import train as cli
-from tests.conftest import SMALL, final_params, numbers, quiet, run_cli
+from tests.conftest import SMALL, exits_2_with_one_line, final_params, numbers, quiet, run_cli
 from vrbfn_jax import agent as A
 from vrbfn_jax import config as C
 from vrbfn_jax import evaluate as E
@@ -266,11 +266,7 @@ def test_simulator_killed_mid_run_is_restarted_and_logged(tmp_path, monkeypatch)
     ],
 )
 def test_bad_arguments_exit_2_with_one_line(args, match, capsys):
-    assert cli.main(args) == 2
-    err = capsys.readouterr().err
-    assert match in err
-    assert len(err.strip().splitlines()) == 1, err
-    assert "Traceback" not in err
+    exits_2_with_one_line(args, match, capsys)
 
 
 def test_help_documents_fields(tmp_path):
