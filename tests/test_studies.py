@@ -169,7 +169,8 @@ def test_study_tables_from_fixture_run_directories(tmp_path):
     root = tmp_path / "results"
     a = fixture_run(root, "dtc", "vrbfn", 0, [10.0, 20.0])
     b = fixture_run(root, "dtc", "vrbfn", 1, [30.0, 30.0])
-    for path, (m320, m160) in ((a, (5.0, 15.0)), (b, (7.0, 30.0))):
+    learned = fixture_run(root, "dtc", "vrbfn_learned", 1, [25.0, 25.0])
+    for path, (m320, m160) in ((a, (5.0, 15.0)), (b, (7.0, 30.0)), (learned, (9.0, 9.0))):
         resize = {
             "evals": {"320x240": _ev(m320, 1.0), "160x120": _ev(m160, 1.0)},
             "image_mse": 0.01 if path == a else 0.03,
@@ -192,6 +193,10 @@ def test_study_tables_from_fixture_run_directories(tmp_path):
     assert c["mean"] == 6.0 and abs(c["std"] - 2**0.5) < 1e-12 and c["seeds"] == 2
     assert abs(c["image_mse"] - 0.02) < 1e-12 and c["trained_resolution_mean"] == 22.5
     assert t3.cells["vrbfn"]["hgs"] is None and t3.text["cnn"]["dtc"] == "no study"
+    # The learned fields' row, after VRBFN's, only because a run of it has the study.
+    assert t3.rows[:3] == ("vrbfn", "vrbfn_learned", "resnet")
+    assert t3.cells["vrbfn_learned"]["dtc"]["mean"] == 9.0 and t3.paper["vrbfn_learned"] == {}
+    assert "vrbfn_learned" not in tables.table3([r for r in runs if r.method == "vrbfn"]).rows
     t5 = tables.table5(runs)
     assert (
         t5.text["dtc %"]["0.01"] == "36% +- 1.0%" and t5.text["dtc %"]["0.2"] == "tau not studied"

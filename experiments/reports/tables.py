@@ -276,13 +276,13 @@ def _budget(runs: list[Run], steps: int | None) -> list[Run]:
     return [r for r in runs if steps is None or r.steps == steps]
 
 
-def rows_of(runs: list[Run], envs) -> tuple[str, ...]:
-    """The paper's methods, then each labelled variant that has a run on one of ``envs``, after
-    its method."""
+def rows_of(runs: list[Run], envs, methods: tuple[str, ...] = METHODS) -> tuple[str, ...]:
+    """``methods`` (the paper's), then after each its own method of ours (``AFTER``) and its
+    labelled variants where ``runs`` hold one on one of ``envs``."""
     variants = sorted({r.row for r in runs if r.label and r.env in envs})
     run_methods = {r.method for r in runs if r.env in envs}
     out = []
-    for m in METHODS:
+    for m in methods:
         extra = [e for e, after in AFTER.items() if after == m and e in run_methods]
         for k in (m, *extra):
             out += [k, *(v for v in variants if v.split("-", 1)[0] == k)]
@@ -510,13 +510,15 @@ def _pool_evals(evals: list[dict], statistic: str) -> dict | None:
 
 def table3(runs: list[Run], policy: str = "greedy", steps: int | None = 1_000_000) -> Table:
     """The paper's Table 3: frames rendered at 320 x 240, and the distances on paired states."""
+    studied = [r for r in _budget(runs, steps) if study_of(r, "resize")]
+    rows = rows_of(studied, ENVS_T1, STUDY_METHODS)
     cells, text = {}, {}
-    for m in STUDY_METHODS:
+    for m in rows:
         cells[m], text[m] = {}, {}
         for e in ENVS_T1:
             recs = [
                 s
-                for r in _budget(runs, steps)
+                for r in studied
                 if (r.env, r.row) == (e, m) and (s := study_of(r, "resize"))
             ]
             c = _pool_evals([s["evals"]["320x240"] for s in recs], "native_return")
@@ -535,7 +537,7 @@ def table3(runs: list[Run], policy: str = "greedy", steps: int | None = 1_000_00
                     f"features {c['feature_mse']:.3g}"
                 )
             )
-    paper = {m: dict(PAPER_T3[m]) for m in STUDY_METHODS}
+    paper = {m: dict(PAPER_T3.get(m, {})) for m in rows}
     notes = (
         "Ours: `study_resize`, the run's eval policy; MSEs are means over seeds, on the same game "
         "states rendered both ways. Paper, dtc: image MSE 0.01; feature MSE "
@@ -545,8 +547,8 @@ def table3(runs: list[Run], policy: str = "greedy", steps: int | None = 1_000_00
     return Table(
         "table3",
         "Table 3: ViZDoom frames rendered at 320 x 240, rescaled to 64 x 64",
-        STUDY_METHODS,
-        tuple(LABELS[m] for m in STUDY_METHODS),
+        rows,
+        tuple(row_label(m) for m in rows),
         ENVS_T1,
         cells,
         text,
