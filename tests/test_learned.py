@@ -84,6 +84,32 @@ def test_learned_trunk_is_eq_2_with_its_fields_masks_at_any_frame_size(size):
     assert got.shape == (2, 40 * 3) and float(aux) == 0.0
 
 
+@pytest.mark.parametrize("method", ["vrbfn_learned", "cnn"])
+def test_acting_on_the_prepared_state_is_acting_on_the_state_bit_for_bit(method):
+    # The learned fields' masks, built once per rollout, against rebuilt at every step; a trunk
+    # with nothing to cache only loses the optimiser's state.
+    agent = A.build(C.resolve(C.defaults(method)))
+    state = agent.state.replace(update_step=jnp.int32(3))
+    ready = agent.acting.prepare(state)
+    cached = "cache" in ready.params.trunk
+    assert cached == (method == "vrbfn_learned") and ready.opt_state == ()
+    frames = jnp.asarray(np.random.default_rng(0).integers(0, 256, (8, 64, 64, 3), np.uint8))
+    key, step, a = jax.random.key(1), jnp.int32(5), agent.acting
+    chex.assert_trees_all_equal(
+        a.policy_step(ready, agent.fixed, frames, key, step),
+        a.policy_step(state, agent.fixed, frames, key, step),
+    )
+    chex.assert_trees_all_equal(
+        a.value_of(ready, agent.fixed, frames), a.value_of(state, agent.fixed, frames)
+    )
+    chex.assert_trees_all_equal(
+        a.greedy_step(ready, agent.fixed, frames), a.greedy_step(state, agent.fixed, frames)
+    )
+    if cached:  # masks of another frame size are refused, not misread
+        with pytest.raises(ValueError, match="cached masks"):
+            a.greedy_step(ready, agent.fixed, frames[:, :32, :32])
+
+
 @pytest.mark.slow
 def test_fields_lr_0_keeps_them_and_trains_as_the_vrbfn_control(tmp_path):
     learned = T.train(_cfg(tmp_path, "--method", "vrbfn_learned", "--vrbfn.lr", "0"), quiet, False)

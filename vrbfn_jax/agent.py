@@ -240,6 +240,8 @@ class Acting(NamedTuple):
     Attributes:
       inputs: shape and dtype of the heads' input per frame (features, or the frame itself).
       actions: shape and dtype of one action.
+      prepare: ``(state) -> state``, what the steps below read, once per rollout or evaluation
+        (``ppo.acting_state``); they take an unprepared state too, only slower.
       policy_step: ``(state, fixed, frames, key, step) -> (action, log_prob, value, inputs)``,
         the action sampled with key ``fold_in(key, step)``.
       value_of: ``(state, fixed, frames) -> value f32[B]``.
@@ -249,6 +251,7 @@ class Acting(NamedTuple):
 
     inputs: jax.ShapeDtypeStruct
     actions: jax.ShapeDtypeStruct
+    prepare: Callable
     policy_step: Callable
     value_of: Callable
     greedy_step: Callable
@@ -286,6 +289,7 @@ def acting(method: Method, learner: ppo.Learner, fixed, obs_shape) -> Acting:
     return Acting(
         inputs=input_spec(method, fixed, obs_shape),
         actions=action,
+        prepare=functools.partial(learner.acting_state, obs_shape=tuple(obs_shape)),
         policy_step=bind(_policy_step),
         value_of=bind(_value_of),
         greedy_step=bind(_greedy_step),

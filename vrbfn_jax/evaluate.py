@@ -113,7 +113,7 @@ def run_eval(plan, acting, state: ppo.TrainState, fixed, key, see=None) -> dict:
     ``see(frames uint8[N, H, W, C], t) -> uint8[N, H, W, C]``, if given, is what the agent sees
     instead of each frame (the studies' corrupted observations)."""
     k_eval = jax.random.fold_in(key, 2)
-    state = ppo.for_acting(state)  # what acting reads, as in training's rollouts
+    state = acting.prepare(state)  # what acting reads, as in training's rollouts
     if plan.cfg.eval_policy == "greedy":
         act = lambda frames, t: acting.greedy_step(state, fixed, frames)
     else:

@@ -573,7 +573,8 @@ class LearnedVRBFN(nn.Module):
     for the frames' size, so acting and the loss always see the current fields, and the
     gradient reaches the centres and widths through the masks as well as through Eq. 2.
     Flax's ``init`` draws the fields as :func:`init`; a run starts instead from the draw of its
-    frozen ``vrbfn`` twin (``{"params": {"fields": to_free(rbf)}}``).
+    frozen ``vrbfn`` twin (``{"params": {"fields": to_free(rbf)}}``). Acting, whose fields stay
+    put for a whole rollout, passes their masks in once (:meth:`acting_cache`) instead.
     """
 
     num_fields: int = 334
@@ -599,10 +600,22 @@ class LearnedVRBFN(nn.Module):
             free = self.param("fields", lambda rng: to_free(draw))
         rbf = from_free(free)
         lead = frames.shape[:-3]
-        m = _masks(rbf, height=h, width=w)
+        if self.has_variable("cache", "masks"):
+            m = self.get_variable("cache", "masks")
+            if m.shape != (rbf.mu_xy.shape[0], h * w):
+                raise ValueError(f"cached masks {m.shape} are not of {h} x {w} frames")
+        else:
+            m = _masks(rbf, height=h, width=w)
         moments = _moments_gemm(m, frames.reshape(-1, h, w, c))
         feats = _activations(rbf, moments).reshape(*lead, -1)
         return feats, jnp.zeros((), jnp.float32)
+
+    def acting_cache(self, frames: jax.Array) -> dict:
+        """``{"cache": {"masks": f32[N, H*W]}}``, the current fields' masks at the frames'
+        size, for every step of a rollout to reuse (``ppo.acting_state``)."""
+        h, w = frames.shape[-3:-1]
+        rbf = from_free(self.get_variable("params", "fields"))
+        return {"cache": {"masks": _masks(rbf, height=h, width=w)}}
 
 
 # ----------------------------------------------------------------------------------------------

@@ -249,6 +249,21 @@ def init(
     return TrainState(params, parts.tx.init(params), zero, zero)
 
 
+def acting_state(parts: Parts, state: TrainState, obs_shape: tuple[int, ...]) -> TrainState:
+    """``state`` as a rollout's acting reads it, for inputs ``[B, *obs_shape]``: without the
+    optimiser's state (:func:`for_acting`), and with the trunk's ``acting_cache`` among its
+    variables where it has one: what it would otherwise rebuild at every step from params that
+    no step of a rollout changes (the learned fields' masks). Acting on it gives, bit for bit,
+    what acting on ``state`` gives; the loss never sees the cache."""
+    state = for_acting(state)
+    if parts.trunk is None or not hasattr(parts.trunk, "acting_cache"):
+        return state
+    trunk = state.params.trunk
+    frames = jax.ShapeDtypeStruct((1, *obs_shape), jnp.uint8)
+    cache = parts.trunk.apply(trunk, frames, method="acting_cache")
+    return state.replace(params=state.params.replace(trunk={**trunk, **cache}))
+
+
 def act(parts: Parts, state: TrainState, obs: jax.Array, key: jax.Array):
     """``obs[B, ...] -> (action[B], log_prob f32[B], value f32[B])``, the action sampled."""
     x, _ = nets.embed(parts.trunk, state.params.trunk, obs)
@@ -404,10 +419,13 @@ class Learner(NamedTuple):
         features as given).
       update: ``(state, Batch, key) -> (state, metrics)``, checked, then jitted as a whole.
       std: ``(update_step) -> f32[]``, the scheduled Gaussian std (continuous actions).
+      acting_state: ``(state, obs_shape) -> state``, what a rollout acts with
+        (:func:`acting_state`).
     """
 
     parts: Parts
     init: Callable
+    acting_state: Callable
     act: Callable
     act_greedy: Callable
     value: Callable
@@ -452,7 +470,8 @@ def make_learner(
     reconstruction loss, logged as ``recon_loss`` (NaN otherwise). ``trunk_lr``: the trunk's
     own Adam learning rate (annealed as the heads' if ``anneal_lr``), its gradient outside the
     heads' global-norm clipping, so that a trunk at rate 0 leaves the heads' update as without
-    it; None: the trunk is trained with the heads.
+    it; None: the trunk is trained with the heads. A trunk may also have a method
+    ``acting_cache(frames) -> variables``, computed once per rollout (:func:`acting_state`).
     """
     if num_updates < 1:
         raise ValueError(f"num_updates must be >= 1, got {num_updates}")
@@ -489,6 +508,7 @@ def make_learner(
     return Learner(
         parts,
         init=bind(init, parts),
+        acting_state=jax.jit(bind(acting_state, parts), static_argnames="obs_shape"),
         act=jax.jit(bind(act, parts)),
         act_greedy=jax.jit(bind(act_greedy, parts)),
         value=jax.jit(bind(value, parts)),

@@ -84,7 +84,7 @@ class HostActing:
 
     def collect(self, state: ppo.TrainState, update: int) -> Collected:
         acting, fixed, buf, obs = self.acting, self.fixed, self.buf, self.obs
-        state = ppo.for_acting(state)
+        state = acting.prepare(state)
         t_sim = t_act = 0.0
         episodes = []
         buf.start()

@@ -516,11 +516,7 @@ def table3(runs: list[Run], policy: str = "greedy", steps: int | None = 1_000_00
     for m in rows:
         cells[m], text[m] = {}, {}
         for e in ENVS_T1:
-            recs = [
-                s
-                for r in studied
-                if (r.env, r.row) == (e, m) and (s := study_of(r, "resize"))
-            ]
+            recs = [s for r in studied if (r.env, r.row) == (e, m) and (s := study_of(r, "resize"))]
             c = _pool_evals([s["evals"]["320x240"] for s in recs], "native_return")
             if c is not None:
                 c["image_mse"] = sum(s["image_mse"] for s in recs) / len(recs)
