@@ -65,12 +65,17 @@ class SweepConfig:
 
 
 class Cell(NamedTuple):
+    """One (env, method, seed) of the grid; ``label``, the train arguments' ``--label``, names
+    it as its run directory does (``hgs/cnn-frozen_ppo/seed2``)."""
+
     env: str
     method: str
     seed: int
+    label: str = ""
 
     def __str__(self) -> str:
-        return f"{self.env}/{self.method}/seed{self.seed}"
+        row = f"{self.method}-{self.label}" if self.label else self.method
+        return f"{self.env}/{row}/seed{self.seed}"
 
 
 class CellResult(NamedTuple):
@@ -110,9 +115,10 @@ def plan(sweep: SweepConfig, train_args: list[str]) -> list[tuple[Cell, C.TrainC
             for seed in dict.fromkeys(sweep.seeds):
                 cell = Cell(env, method, seed)
                 try:
-                    out.append((cell, parse(cell_argv(sweep, cell, train_args))))
+                    cfg = parse(cell_argv(sweep, cell, train_args))
                 except C.ConfigError as err:
                     raise C.ConfigError(f"cell {cell}: {err}") from None
+                out.append((cell._replace(label=cfg.label), cfg))
     return out
 
 

@@ -265,6 +265,11 @@ def test_a_labelled_variant_lives_apart_and_has_its_own_row(tmp_path, capsys):
     assert rundir.run_path(cfg) == (root / "hgs" / "cnn-ppo_frozen" / "seed0").resolve()
     assert cli.main([*args[:-1], "frozen/../x", "--steps", "64"]) == 2
     assert "--label 'frozen/../x': use letters, digits" in capsys.readouterr().err
+    # A sweep's cell is named as its run directory is: in its log lines, records, Ray tasks.
+    sweep = S.SweepConfig(envs=("hgs",), methods=("cnn",), seeds=(2,), runs=str(root))
+    [(cell, cell_cfg)] = S.plan(sweep, ["--label", "ppo_frozen"])
+    assert str(cell) == "hgs/cnn-ppo_frozen/seed2" and cell_cfg.label == "ppo_frozen"
+    assert S.cell_argv(sweep, cell, [])[:6] == ["--env", "hgs", "--method", "cnn", "--seed", "2"]
     fixture_run(root, "hgs", "cnn", 0, [10.0])
     fixture_run(root, "hgs", "cnn", 0, [30.0], label="ppo_frozen")
     fixture_run(root, "hgs", "cnn", 1, [50.0], label="ppo_frozen")
