@@ -4,6 +4,7 @@ the real pipeline at a tiny budget."""
 
 import dataclasses
 import json
+import shutil
 
 import chex
 import jax
@@ -367,6 +368,21 @@ def test_pretraining_resumes_after_an_interrupted_epoch(tmp_path, monkeypatch):
     fresh = _cfg(tmp_path / "fresh", "auto", *TINY_AUTO)
     pretrain.ensure(C.resolve(fresh), log=quiet, progress=False)
     chex.assert_trees_all_equal(pretrain.load(cfg), pretrain.load(fresh))
+
+
+@pytest.mark.slow
+def test_pretraining_cache_without_its_checkpoints_is_rebuilt(tmp_path):
+    # As a cache copied from results/ (records, no checkpoints): the pass is trained again, from
+    # the kept frames, to the same params, instead of every PPO seed failing at load time.
+    cfg = _cfg(tmp_path, "auto", *TINY_AUTO)
+    path = pretrain.ensure(C.resolve(cfg), log=quiet, progress=False)
+    before = pretrain.load(cfg)
+    shutil.rmtree(path / "checkpoints")
+    logs = []
+    pretrain.ensure(C.resolve(dataclasses.replace(cfg, seed=1)), log=logs.append, progress=False)
+    assert any("its checkpoint is not in the cache: pre-training again" in m for m in logs)
+    assert not any("gathering" in m for m in logs)
+    chex.assert_trees_all_equal(pretrain.load(cfg), before)
 
 
 def test_pretraining_stops_at_the_heldout_plateau():

@@ -179,7 +179,14 @@ def _ensure(plan: C.Plan, log, progress: bool | None) -> Path:
     a = cfg.auto
     done = _read_losses(path)
     if done is not None and done.get("used") == stop_epoch(done["heldout"], a.epochs, a.plateau):
-        return path
+        if _has_pass(path, done["used"]):
+            return path
+        # A cache copied without its checkpoints (they are not committed) would fail every PPO
+        # seed at load time; the pass is rebuilt instead, from the kept frames if they are there.
+        log(
+            f"auto: {path / 'losses.json'} names epoch {done['used']}, but its checkpoint is "
+            "not in the cache: pre-training again"
+        )
     use_bar = sys.stderr.isatty() if progress is None else progress
     path.mkdir(parents=True, exist_ok=True)
     record.write_json(path / "config.json", {"config": cache_config(plan)}, stamp)
@@ -200,6 +207,15 @@ def _ensure(plan: C.Plan, log, progress: bool | None) -> Path:
     record.write_json(path / "losses.json", losses, stamp)
     log(f"auto: pre-trained ({losses['wall_s']:.0f} s this call): {path}")
     return path
+
+
+def _has_pass(path: Path, epoch: int) -> bool:
+    """Whether the cache holds the checkpoint of pass ``epoch``."""
+    ckpt = rundir.Checkpoints(path, keep=None)
+    try:
+        return epoch in ckpt.steps()
+    finally:
+        ckpt.close()
 
 
 def _frames(plan: C.Plan, path: Path, log, use_bar: bool) -> np.ndarray:

@@ -334,6 +334,10 @@ class Checkpoints:
     def latest(self) -> int | None:
         return self._mgr.latest_step()
 
+    def steps(self) -> list[int]:
+        """The updates whose checkpoints are on disk, in order."""
+        return sorted(self._mgr.all_steps())
+
     def save(self, update: int, tree, meta: dict) -> None:
         """Saves the checkpoint of ``update`` whole, or raises :class:`RunIOError` in one line
         with nothing of it left behind: the checkpoints before it stay as they were."""
