@@ -224,7 +224,8 @@ def fields_figure(run: tables.Run, path: Path) -> Path | None:
     axes[3].set_xlabel("distance a centre moved (pixels)")
     axes[3].set_ylabel("fields")
     axes[3].set_title(
-        f"median {np.median(d['centre']):.1f} px; widths x{np.exp(np.median(d['width'])):.2f}, "
+        f"centres moved {np.median(d['centre']):.1f} px (median)\n"
+        f"widths x{np.exp(np.median(d['width'])):.2f}, "
         f"colour widths x{np.exp(np.median(d['colour_width'])):.2f} (medians)",
         fontsize=9,
     )
