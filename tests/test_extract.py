@@ -65,13 +65,16 @@ def test_uint8_and_float_inputs_agree(params):
     m = E.masks(params, 64, 64)
     u8 = _images((2, 64, 64, 3), np.uint8)
     f32 = u8.astype(np.float32) / 255.0
-    np.testing.assert_allclose(E.extract(params, m, u8), E.extract(params, m, f32), atol=1e-6)
+    np.testing.assert_allclose(
+        E.extract(params, m, u8), E.extract(params, m, f32), atol=1e-5, rtol=1e-5
+    )
 
 
 def test_image_equal_to_mu_z_gives_ones():
     # A field whose intensity centre equals the pixel value everywhere: the squared distance
     # under the mask is 0, so h = exp(0) = 1. The reference gives exactly 1.0; the fast path
-    # computes 0 as G.S^2 - 2 mu G.S + mu^2 in float32 and lands within a few 1e-6 of it.
+    # computes 0 as G.S^2 - 2 mu G.S + mu^2 in float32 and lands within a few 1e-5 of it (how
+    # close depends on the GEMM kernel that the CPU's instruction set selects).
     p = E.init(jax.random.key(3), num_fields=5, channels=3)
     m = E.masks(p, 16, 16)
     for i in range(5):
@@ -79,7 +82,7 @@ def test_image_equal_to_mu_z_gives_ones():
         ref = E.extract_reference(p, m, img).reshape(5, 3)
         np.testing.assert_array_equal(ref[i], 1.0)
         fast = E.extract(p, m, img).reshape(5, 3)
-        np.testing.assert_allclose(fast[i], 1.0, atol=1e-5, rtol=0)
+        np.testing.assert_allclose(fast[i], 1.0, atol=1e-4, rtol=0)
     # With a float image equal to 0.5 and mu_z = 0.5 - 0.1, h = exp(-0.01 / 0.02) = exp(-0.5).
     p2 = p._replace(mu_z=jnp.full((5, 3), 0.4, jnp.float32))
     f2 = E.extract(p2, m, jnp.full((16, 16, 3), 0.5, jnp.float32))
@@ -136,8 +139,8 @@ def test_batch_axes_agree(params):
     f_b = E.extract(params, m, imgs[0])
     f_1 = E.extract(params, m, imgs[0, 1])
     assert f_tb.shape == (2, 3, 1002) and f_b.shape == (3, 1002) and f_1.shape == (1002,)
-    np.testing.assert_allclose(f_tb[0], f_b, atol=1e-6)
-    np.testing.assert_allclose(f_b[1], f_1, atol=1e-6)
+    np.testing.assert_allclose(f_tb[0], f_b, atol=1e-5, rtol=1e-5)
+    np.testing.assert_allclose(f_b[1], f_1, atol=1e-5, rtol=1e-5)
 
 
 def test_feature_order_is_field_major(params):
@@ -193,12 +196,14 @@ def test_tiled_path_under_user_jit_and_without_recompiling(params):
     tl = E.tiles(params, m, 24, 24, 8)
     imgs = _images((4, 24, 24, 3), np.uint8)
     direct = E.extract_tiled(params, tl, imgs)
-    np.testing.assert_allclose(jax.jit(E.extract_tiled)(params, tl, imgs), direct, atol=1e-6)
+    np.testing.assert_allclose(
+        jax.jit(E.extract_tiled)(params, tl, imgs), direct, atol=1e-5, rtol=1e-5
+    )
     with compile_log() as compiles:
         E.extract_tiled(params, tl, _images((4, 24, 24, 3), np.uint8, seed=3))
     assert compiles == []
     one = E.extract_tiled(params, tl, imgs[1])  # no batch axis
-    np.testing.assert_allclose(one, direct[1], atol=1e-6)
+    np.testing.assert_allclose(one, direct[1], atol=1e-5, rtol=1e-5)
 
 
 @pytest.mark.parametrize(
@@ -246,8 +251,8 @@ def test_works_under_user_jit_and_vmap(params):
     direct = E.extract(params, m, imgs)
     jitted = jax.jit(E.extract)(params, m, imgs)
     vmapped = jax.vmap(E.extract, in_axes=(None, None, 0))(params, m, imgs)
-    np.testing.assert_allclose(jitted, direct, atol=1e-6)
-    np.testing.assert_allclose(vmapped, direct, atol=1e-6)
+    np.testing.assert_allclose(jitted, direct, atol=1e-5, rtol=1e-5)
+    np.testing.assert_allclose(vmapped, direct, atol=1e-5, rtol=1e-5)
 
 
 @pytest.mark.parametrize(

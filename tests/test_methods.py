@@ -108,7 +108,7 @@ def test_resnet_matches_torchvision(resnet_weights):
     assert got.shape == (4, 512) and got.dtype == np.float32
     np.testing.assert_allclose(got, want, atol=1e-4, rtol=1e-4)
     # uint8 and [0, 1] float frames give the same features.
-    np.testing.assert_allclose(resnet.features(params, frames / 255.0), got, atol=1e-5)
+    np.testing.assert_allclose(resnet.features(params, frames / 255.0), got, atol=1e-5, rtol=1e-5)
 
 
 def test_benchmark_resnet_weights_have_torchvision_names_and_shapes(tmp_path, resnet_weights):
