@@ -9,6 +9,10 @@ from vrbfn_jax import extract as E
 
 from .conftest import compile_log
 
+# Two float32 paths to one value: their GEMMs sum in another order, and by how much that
+# rounds depends on the kernel the CPU's instruction set selects (AVX2 against AVX-512).
+F32 = dict(atol=1e-5, rtol=1e-5)
+
 
 @pytest.fixture(scope="module")
 def params():
@@ -65,9 +69,7 @@ def test_uint8_and_float_inputs_agree(params):
     m = E.masks(params, 64, 64)
     u8 = _images((2, 64, 64, 3), np.uint8)
     f32 = u8.astype(np.float32) / 255.0
-    np.testing.assert_allclose(
-        E.extract(params, m, u8), E.extract(params, m, f32), atol=1e-5, rtol=1e-5
-    )
+    np.testing.assert_allclose(E.extract(params, m, u8), E.extract(params, m, f32), **F32)
 
 
 def test_image_equal_to_mu_z_gives_ones():
@@ -139,8 +141,8 @@ def test_batch_axes_agree(params):
     f_b = E.extract(params, m, imgs[0])
     f_1 = E.extract(params, m, imgs[0, 1])
     assert f_tb.shape == (2, 3, 1002) and f_b.shape == (3, 1002) and f_1.shape == (1002,)
-    np.testing.assert_allclose(f_tb[0], f_b, atol=1e-5, rtol=1e-5)
-    np.testing.assert_allclose(f_b[1], f_1, atol=1e-5, rtol=1e-5)
+    np.testing.assert_allclose(f_tb[0], f_b, **F32)
+    np.testing.assert_allclose(f_b[1], f_1, **F32)
 
 
 def test_feature_order_is_field_major(params):
@@ -196,14 +198,12 @@ def test_tiled_path_under_user_jit_and_without_recompiling(params):
     tl = E.tiles(params, m, 24, 24, 8)
     imgs = _images((4, 24, 24, 3), np.uint8)
     direct = E.extract_tiled(params, tl, imgs)
-    np.testing.assert_allclose(
-        jax.jit(E.extract_tiled)(params, tl, imgs), direct, atol=1e-5, rtol=1e-5
-    )
+    np.testing.assert_allclose(jax.jit(E.extract_tiled)(params, tl, imgs), direct, **F32)
     with compile_log() as compiles:
         E.extract_tiled(params, tl, _images((4, 24, 24, 3), np.uint8, seed=3))
     assert compiles == []
     one = E.extract_tiled(params, tl, imgs[1])  # no batch axis
-    np.testing.assert_allclose(one, direct[1], atol=1e-5, rtol=1e-5)
+    np.testing.assert_allclose(one, direct[1], **F32)
 
 
 @pytest.mark.parametrize(
@@ -251,8 +251,8 @@ def test_works_under_user_jit_and_vmap(params):
     direct = E.extract(params, m, imgs)
     jitted = jax.jit(E.extract)(params, m, imgs)
     vmapped = jax.vmap(E.extract, in_axes=(None, None, 0))(params, m, imgs)
-    np.testing.assert_allclose(jitted, direct, atol=1e-5, rtol=1e-5)
-    np.testing.assert_allclose(vmapped, direct, atol=1e-5, rtol=1e-5)
+    np.testing.assert_allclose(jitted, direct, **F32)
+    np.testing.assert_allclose(vmapped, direct, **F32)
 
 
 @pytest.mark.parametrize(
