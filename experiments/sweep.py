@@ -16,13 +16,16 @@ is retried by Ray (``--retries``) and resumes from its checkpoint. Each cell log
 ``train.log`` in its run directory.
 
 Exit status: 0 every cell finished, 1 some cell failed (the others ran), 2 bad arguments,
-130 interrupted (running cells checkpointed; run the same command again to resume).
+130 interrupted by Ctrl-C or SIGTERM (running cells checkpointed; run the same command again
+to resume).
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
+import signal
 import socket
 import sys
 import time
@@ -297,24 +300,25 @@ def sweep(sweep_cfg: SweepConfig, train_args: list[str], log=print) -> list[Cell
             f"({ray.cluster_resources().get('CPU', 0):g} CPUs)"
         )
         bar = tqdm(total=len(todo), desc="sweep", unit="cell", disable=not sys.stderr.isatty())
-        try:
-            _collect(pending, results, bar, log)
-        except KeyboardInterrupt:
-            log(
-                f"interrupted: asking the {len(pending)} unfinished cells to checkpoint and stop "
-                "(Ctrl-C again to stop at once)"
-            )
-            for ref in pending:
-                ray.cancel(ref)
+        with _sigterm_as_ctrl_c():
             try:
                 _collect(pending, results, bar, log)
             except KeyboardInterrupt:
+                log(
+                    f"interrupted: asking the {len(pending)} unfinished cells to checkpoint and "
+                    "stop (Ctrl-C again to stop at once)"
+                )
                 for ref in pending:
-                    ray.cancel(ref, force=True)
-                for cell, cfg in pending.values():
-                    results[cell] = CellResult(cell, "interrupted", str(rundir.run_path(cfg)))
-        finally:
-            bar.close()
+                    ray.cancel(ref)
+                try:
+                    _collect(pending, results, bar, log)
+                except KeyboardInterrupt:
+                    for ref in pending:
+                        ray.cancel(ref, force=True)
+                    for cell, cfg in pending.values():
+                        results[cell] = CellResult(cell, "interrupted", str(rundir.run_path(cfg)))
+            finally:
+                bar.close()
     attempts = _attempts(names)
     ordered = [results[cell]._replace(attempts=attempts.get(cell)) for cell, _ in cells]
     retried = sum(max(0, (a or 1) - 1) for a in attempts.values())
@@ -383,7 +387,11 @@ def start_ray(address: str | None, setup_hook: str | None = None) -> None:
         # JAX warns at any fork; Ray's fork is followed by exec (its own processes).
         warnings.filterwarnings("ignore", "os.fork", RuntimeWarning)
         try:
-            context = ray.init(address=address, log_to_driver=True, runtime_env=env, **local)
+            # "local": a cluster of this sweep's own even when `ray start` left one on this machine
+            # (ray.init() would join that one, by its address file in /tmp/ray).
+            context = ray.init(
+                address=address or "local", log_to_driver=True, runtime_env=env, **local
+            )
         except (ray.exceptions.AuthenticationError, ConnectionError) as err:
             if isinstance(err, ConnectionError) and not any(
                 word in held() for word in ("InvalidAuthToken", "Unauthenticated")
@@ -440,6 +448,22 @@ def _collect(pending: dict, results: dict, bar, log) -> None:
             results[cell] = r
             bar.update(1)
             (bar.write if not bar.disable else log)(_line(r))
+
+
+@contextlib.contextmanager
+def _sigterm_as_ctrl_c():
+    """SIGTERM (``kill``, a batch scheduler's preemption) takes Ctrl-C's path while the cells run:
+    they checkpoint and stop. Set after ``ray.init``, which installs a SIGTERM handler of its own
+    that exits the driver at once (and Ray then kills the cells it owned)."""
+    try:
+        previous = signal.signal(signal.SIGTERM, signal.default_int_handler)
+    except ValueError:  # not the main thread
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _split_argv(argv: list[str]) -> tuple[list[str], list[str]]:

@@ -13,7 +13,8 @@ random actions, no training). The PPO defaults of cnn and cnn_auto are the Atari
 Exit status: 0 done (or already done), 1 stopped on a non-finite loss or a file that cannot be
 read or written (a full disk, a damaged config.json: one line that says what to do; --debug or
 VRBFN_DEBUG=1 adds the traceback), 2 bad arguments or a run directory in use by another command,
-130 interrupted (a checkpoint was saved; run the same command again to resume).
+130 interrupted by Ctrl-C or SIGTERM (a checkpoint was saved; run the same command again to
+resume).
 """
 
 from __future__ import annotations

@@ -1,9 +1,9 @@
 """Fault injection for the tests, through the host loop's ``train.AFTER_UPDATE`` hook.
 
 After update N, ``VRBFN_FAULT=kill@N`` sends SIGKILL to the trainer, ``sigint@N`` SIGINT,
-``groupint@N`` SIGINT to its whole process group (as a terminal's Ctrl-C), ``simkill@N`` SIGKILL
-to one ViZDoom simulator and ``actorkill@N`` SIGKILL to actor 0 (with ``--actors``). Unset, the
-hook does nothing.
+``sigterm@N`` SIGTERM, ``groupint@N`` SIGINT to its whole process group (as a terminal's
+Ctrl-C), ``simkill@N`` SIGKILL to one ViZDoom simulator and ``actorkill@N`` SIGKILL to actor 0
+(with ``--actors``). Unset, the hook does nothing.
 
 - in the test process: :func:`install` (``conftest.py`` does, for every test);
 - a training command: ``python -m tests.faults ARGS`` is ``python -m experiments.train ARGS``
@@ -38,7 +38,8 @@ def inject(update: int, acting) -> None:
     elif kind == "groupint":
         os.killpg(os.getpgrp(), signal.SIGINT)
     else:
-        os.kill(os.getpid(), signal.SIGKILL if kind == "kill" else signal.SIGINT)
+        sig = {"kill": signal.SIGKILL, "sigint": signal.SIGINT, "sigterm": signal.SIGTERM}[kind]
+        os.kill(os.getpid(), sig)
 
 
 def install() -> None:

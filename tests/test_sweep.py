@@ -146,7 +146,11 @@ def _launch(args, log: Path) -> subprocess.Popen:
 
 
 @pytest.mark.slow
-def test_ctrl_c_checkpoints_the_running_cells_and_the_same_command_resumes(tmp_path):
+@pytest.mark.parametrize("stop", ["ctrl-c", "sigterm"])
+def test_an_interrupt_checkpoints_the_running_cells_and_the_same_command_resumes(tmp_path, stop):
+    """Ctrl-C reaches the terminal's whole process group; SIGTERM (a scheduler's preemption,
+    ``kill``) reaches the driver alone. Both take the same path, so the resume that follows is
+    checked once."""
     runs = tmp_path / "runs"
     fast = ["--num-envs", "2", "--num-workers", "0", "--rollout-steps", "8"]
     args = [
@@ -162,10 +166,13 @@ def test_ctrl_c_checkpoints_the_running_cells_and_the_same_command_resumes(tmp_p
             break
         time.sleep(0.2)
     assert proc.poll() is None, (tmp_path / "first.txt").read_text()
-    # Freeze the cell so that it cannot finish before Ctrl-C reaches it, then press Ctrl-C.
+    # Freeze the cell so that it cannot finish before the signal reaches it, then send it.
     cell_pid = int(re.search(r"pid (\d+)", (path / "train.log").read_text()).group(1))
     os.kill(cell_pid, signal.SIGSTOP)
-    os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C in the terminal sends
+    if stop == "ctrl-c":
+        os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C in the terminal sends
+    else:
+        os.kill(proc.pid, signal.SIGTERM)
     time.sleep(2)
     os.kill(cell_pid, signal.SIGCONT)
     assert proc.wait(timeout=180) == 130, (tmp_path / "first.txt").read_text()
@@ -176,6 +183,8 @@ def test_ctrl_c_checkpoints_the_running_cells_and_the_same_command_resumes(tmp_p
     at = saved.latest()
     saved.close()
     assert at is not None and 2 < at < 100, at
+    if stop == "sigterm":
+        return
 
     proc = _launch(args, tmp_path / "second.txt")
     assert proc.wait(timeout=300) == 0, (tmp_path / "second.txt").read_text()
@@ -300,10 +309,12 @@ def _free_port() -> int:
 @pytest.fixture
 def loopback_head():
     """A Ray head of this test's own on the loopback address, with token authentication on,
-    started as the README's recipe starts one (its ports apart from any other cluster here)."""
+    started as the README's recipe starts one (its ports apart from any other cluster here).
+    Its ``RAY_TMPDIR`` stands for /tmp: there ``ray start`` notes the head's address, where a
+    bare ``ray.init()`` on this machine would find it and join."""
     token = uuid.uuid4().hex
     temp = tempfile.mkdtemp(prefix="rayhead", dir="/tmp")  # Ray's socket paths must be short
-    env = {**os.environ, "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": token}
+    env = {**os.environ, "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": token, "RAY_TMPDIR": temp}
     env["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"  # a single host: stay on loopback
     port = _free_port()
     base = 30000 + port % 20000
@@ -311,7 +322,7 @@ def loopback_head():
         [
             str(Path(sys.executable).parent / "ray"),
             *("start", "--head", "--node-ip-address=127.0.0.1", f"--port={port}"),
-            *("--num-cpus=2", "--disable-usage-stats", f"--temp-dir={temp}"),
+            *("--num-cpus=2", "--disable-usage-stats", f"--temp-dir={temp}/ray"),
             f"--dashboard-port={_free_port()}",
             f"--ray-client-server-port={_free_port()}",
             f"--dashboard-agent-listen-port={_free_port()}",
@@ -339,10 +350,10 @@ def loopback_head():
         shutil.rmtree(temp, ignore_errors=True)
 
 
-def _sweep_cli(tmp_path, env, address, token):
+def _sweep_cli(tmp_path, env, address, token, runs="runs"):
     env = {**env, "RAY_ADDRESS": address, "RAY_AUTH_TOKEN": token}
     args = ["--envs", "hgs", "--seeds", "0", "--steps", "384", "--eval-episodes", "2"]
-    args += ["--runs", str(tmp_path / "runs"), "--cpus-per-cell", "1", "--no-sampled", "--", *TINY]
+    args += ["--runs", str(tmp_path / runs), "--cpus-per-cell", "1", "--no-sampled", "--", *TINY]
     return subprocess.run(
         [sys.executable, "-m", "experiments.sweep", *args],
         cwd=ROOT,
@@ -366,6 +377,12 @@ def test_a_sweep_joins_an_existing_cluster_with_its_token(tmp_path, loopback_hea
     assert ok.returncode == 0, ok.stderr[-3000:]
     assert "hgs/vrbfn/seed0: finished: greedy" in ok.stdout
     assert json.loads((tmp_path / "runs/hgs/vrbfn/seed0/eval.json").read_text())["episodes"] == 2
+    # With no address, the sweep starts a cluster of its own rather than joining the one that
+    # `ray start` left on this machine (which would ask for the token it is not given).
+    bare = {k: v for k, v in env.items() if not k.startswith("RAY_AUTH")}
+    solo = _sweep_cli(tmp_path, bare, "", "", runs="solo")
+    assert solo.returncode == 0, solo.stderr[-3000:]
+    assert "hgs/vrbfn/seed0: finished: greedy" in solo.stdout
 
 
 def test_an_unreachable_cluster_is_one_line(tmp_path):

@@ -188,9 +188,10 @@ def test_sigkill_then_resume_is_bit_identical(tmp_path):
 
 
 @pytest.mark.slow
-def test_sigint_saves_and_says_how_to_resume(tmp_path):
+@pytest.mark.parametrize("sig", ["sigint", "sigterm"])  # Ctrl-C, and a scheduler's preemption
+def test_an_interrupt_saves_and_says_how_to_resume(tmp_path, sig):
     args = [*SMALL, "--eval-episodes", "0", "--runs", str(tmp_path / "runs")]
-    out = run_cli(args, tmp_path, {"VRBFN_FAULT": "sigint@3"})
+    out = run_cli(args, tmp_path, {"VRBFN_FAULT": f"{sig}@3"})
     assert out.returncode == 130, out.stderr
     assert "checkpoint saved at update 3" in out.stdout and "again to resume" in out.stdout
     assert "Traceback" not in out.stderr

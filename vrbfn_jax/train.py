@@ -40,17 +40,22 @@ class Outcome(NamedTuple):
 
 
 class _Interrupt:
-    """First Ctrl-C: finish the current update, checkpoint and stop. Second: stop at once."""
+    """First Ctrl-C or SIGTERM: finish the current update, checkpoint and stop. Second: stop at
+    once. SIGTERM is what a batch scheduler (SLURM, Kubernetes) or ``kill`` sends before its
+    SIGKILL, so a preempted run keeps its last update as a Ctrl-C'd one does."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
     def __init__(self):
         self.requested = False
-        self._previous = None
+        self._previous = {}
 
     def __enter__(self):
         try:
-            self._previous = signal.signal(signal.SIGINT, self._handle)
-        except ValueError:  # not the main thread: no handler, Ctrl-C behaves as usual
-            self._previous = None
+            for sig in self.SIGNALS:
+                self._previous[sig] = signal.signal(sig, self._handle)
+        except ValueError:  # not the main thread: no handler, the signals behave as usual
+            self._previous = {}
         return self
 
     def _handle(self, signum, frame):
@@ -59,8 +64,8 @@ class _Interrupt:
         self.requested = True
 
     def __exit__(self, *exc):
-        if self._previous is not None:
-            signal.signal(signal.SIGINT, self._previous)
+        for sig, previous in self._previous.items():
+            signal.signal(sig, previous)
 
 
 # Called after each update as ``hook(update, acting)`` (``acting``: the rollout layout): for tools
