@@ -317,7 +317,7 @@ def loopback_head():
     env = {**os.environ, "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": token, "RAY_TMPDIR": temp}
     env["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"  # a single host: stay on loopback
     port = _free_port()
-    base = 30000 + port % 20000
+    base = 20000 + port % 10000  # below the kernel's ephemeral range, where _free_port draws
     subprocess.run(
         [
             str(Path(sys.executable).parent / "ray"),
