@@ -39,6 +39,10 @@ def test_across_tasks_matches_the_formulas_and_repeats_itself():
     )
     assert a["cnn"]["p_reference_better"]["value"] == pytest.approx(want)
     assert "p_reference_better" not in a["vrbfn"]
+    # Each method draws from its own seed: another method beside it, or a different order,
+    # leaves its intervals as they were.
+    more = {"auto": rng.normal(0.5, 0.3, (3, 3)), **scores}
+    assert {m: stats.across_tasks(more, "vrbfn")[m] for m in scores} == a
 
 
 @pytest.mark.slow

@@ -10,13 +10,16 @@ Three to five seeds per cell make a mean +- std say little; these say how sure i
   and the probability that VRBFN improves on each method (:func:`across_tasks`);
 - the performance profile of those normalised scores (:func:`performance_profile`).
 
-Every bootstrap draws from its own fixed seed (:data:`BOOTSTRAP_SEED`), so the same runs give
-the same intervals, to the last digit.
+Every interval is drawn on its own: a cell's from :data:`BOOTSTRAP_SEED`, a method's across tasks
+from a seed made of it and the method's name (:func:`method_seed`). The same runs give the same
+intervals to the last digit, and an interval depends on its own scores only, not on which other
+methods are in the table.
 """
 
 from __future__ import annotations
 
 import contextlib
+import zlib
 
 import numpy as np
 
@@ -25,31 +28,46 @@ BOOTSTRAP_SEED = 0
 CONFIDENCE = 0.95
 
 
-def _rng() -> np.random.RandomState:
-    return np.random.RandomState(BOOTSTRAP_SEED)
+def method_seed(name: str) -> int:
+    """The bootstrap seed of one method: from :data:`BOOTSTRAP_SEED` and the method's name, so
+    that adding or removing another method leaves its draws as they were."""
+    key = [BOOTSTRAP_SEED, zlib.crc32(name.encode())]
+    return int(np.random.SeedSequence(key).generate_state(1)[0])
 
 
-def _estimates(scores, func):
-    """rliable's stratified bootstrap intervals, from the fixed seed."""
+def _estimates(scores: dict, func) -> tuple[dict, dict]:
+    """rliable's stratified bootstrap intervals, each method from its own seed."""
+    points, intervals = {}, {}
+    for name, x in scores.items():
+        point, ci = _estimate_one(name, x, func, method_seed(name))
+        points[name], intervals[name] = point[name], ci[name]
+    return points, intervals
+
+
+def _estimate_one(name: str, x, func, seed: int):
     import warnings
 
     from rliable import library
 
-    with warnings.catch_warnings(), _global_seed():
+    with warnings.catch_warnings(), _global_seed(seed):
         # arch prefers a Generator; rliable hands it a RandomState, which it still honours.
         warnings.filterwarnings("ignore", "random_state is deprecated", FutureWarning)
         return library.get_interval_estimates(
-            scores, func, reps=REPS, confidence_interval_size=CONFIDENCE, random_state=_rng()
+            {name: x},
+            func,
+            reps=REPS,
+            confidence_interval_size=CONFIDENCE,
+            random_state=np.random.RandomState(seed),
         )
 
 
 @contextlib.contextmanager
-def _global_seed():
+def _global_seed(seed: int):
     """rliable's stratified resampling of several tasks draws from numpy's global generator,
     not from the ``random_state`` it is given: that generator is seeded for the call, and put
     back as it was after."""
     before = np.random.get_state()  # noqa: NPY002 - rliable reads the legacy global one
-    np.random.seed(BOOTSTRAP_SEED)  # noqa: NPY002
+    np.random.seed(seed)  # noqa: NPY002
     try:
         yield
     finally:
@@ -63,8 +81,9 @@ def seed_interval(means: list[float]) -> dict | None:
 
     if len(means) < 2:
         return None
-    scores = {"cell": np.asarray(means, np.float64)[:, None]}  # [seeds, 1 task]
-    point, ci = _estimates(scores, lambda x: np.array([metrics.aggregate_mean(x)]))
+    x = np.asarray(means, np.float64)[:, None]  # [seeds, 1 task]
+    func = lambda x: np.array([metrics.aggregate_mean(x)])  # noqa: E731
+    point, ci = _estimate_one("cell", x, func, BOOTSTRAP_SEED)  # one cell, on its own already
     return {
         "mean": float(point["cell"][0]),
         "low": float(ci["cell"][0, 0]),
@@ -121,5 +140,9 @@ def performance_profile(scores: dict[str, np.ndarray], taus: np.ndarray):
     (the share of runs whose normalised score exceeds each tau)."""
     from rliable import library
 
-    with _global_seed():  # its bootstrap takes no seed of its own
-        return library.create_performance_profile(scores, taus, reps=2000)
+    profiles, bands = {}, {}
+    for name, x in scores.items():
+        with _global_seed(method_seed(name)):  # its bootstrap takes no seed of its own
+            p, b = library.create_performance_profile({name: x}, taus, reps=REPS)
+        profiles[name], bands[name] = p[name], b[name]
+    return profiles, bands

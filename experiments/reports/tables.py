@@ -421,7 +421,8 @@ def table1_across(runs: list[Run], policy: str = "greedy", steps: int | None = 1
         f"{policy} test episodes. IQM: the interquartile mean over every (seed, task); "
         "P(VRBFN > it): the probability that a VRBFN run beats a run of that method on a task "
         "(Mann-Whitney), averaged over tasks. 95 % stratified bootstrap intervals (rliable, "
-        f"{stats.REPS:,} resamples, bootstrap seed {stats.BOOTSTRAP_SEED}); each method on the "
+        f"{stats.REPS:,} resamples, each method's bootstrap seeded from {stats.BOOTSTRAP_SEED} and "
+        "its name); each method on the "
         "seeds it has on all three tasks."
     ]
     if missing:
