@@ -35,16 +35,23 @@ def method_seed(name: str) -> int:
     return int(np.random.SeedSequence(key).generate_state(1)[0])
 
 
+def _per_method(scores: dict, estimate) -> tuple[dict, dict]:
+    """``estimate({name: x}, seed) -> (points, bands)`` run for each method alone, from its own
+    seed (:func:`method_seed`), and the results gathered by method."""
+    points, bands = {}, {}
+    for name, x in scores.items():
+        point, band = estimate({name: x}, method_seed(name))
+        points[name], bands[name] = point[name], band[name]
+    return points, bands
+
+
 def _estimates(scores: dict, func) -> tuple[dict, dict]:
     """rliable's stratified bootstrap intervals, each method from its own seed."""
-    points, intervals = {}, {}
-    for name, x in scores.items():
-        point, ci = _estimate_one(name, x, func, method_seed(name))
-        points[name], intervals[name] = point[name], ci[name]
-    return points, intervals
+    return _per_method(scores, lambda one, seed: _intervals(one, func, seed))
 
 
-def _estimate_one(name: str, x, func, seed: int):
+def _intervals(scores: dict, func, seed: int):
+    """rliable's stratified bootstrap intervals of ``scores``, from ``seed``."""
     import warnings
 
     from rliable import library
@@ -53,7 +60,7 @@ def _estimate_one(name: str, x, func, seed: int):
         # arch prefers a Generator; rliable hands it a RandomState, which it still honours.
         warnings.filterwarnings("ignore", "random_state is deprecated", FutureWarning)
         return library.get_interval_estimates(
-            {name: x},
+            scores,
             func,
             reps=REPS,
             confidence_interval_size=CONFIDENCE,
@@ -81,9 +88,8 @@ def seed_interval(means: list[float]) -> dict | None:
 
     if len(means) < 2:
         return None
-    x = np.asarray(means, np.float64)[:, None]  # [seeds, 1 task]
-    func = lambda x: np.array([metrics.aggregate_mean(x)])  # noqa: E731
-    point, ci = _estimate_one("cell", x, func, BOOTSTRAP_SEED)  # one cell, on its own already
+    scores = {"cell": np.asarray(means, np.float64)[:, None]}  # [seeds, 1 task]
+    point, ci = _intervals(scores, lambda x: np.array([metrics.aggregate_mean(x)]), BOOTSTRAP_SEED)
     return {
         "mean": float(point["cell"][0]),
         "low": float(ci["cell"][0, 0]),
@@ -140,9 +146,8 @@ def performance_profile(scores: dict[str, np.ndarray], taus: np.ndarray):
     (the share of runs whose normalised score exceeds each tau)."""
     from rliable import library
 
-    profiles, bands = {}, {}
-    for name, x in scores.items():
-        with _global_seed(method_seed(name)):  # its bootstrap takes no seed of its own
-            p, b = library.create_performance_profile({name: x}, taus, reps=REPS)
-        profiles[name], bands[name] = p[name], b[name]
-    return profiles, bands
+    def profile(one: dict, seed: int):
+        with _global_seed(seed):  # its bootstrap takes no seed of its own
+            return library.create_performance_profile(one, taus, reps=REPS)
+
+    return _per_method(scores, profile)

@@ -422,8 +422,7 @@ def table1_across(runs: list[Run], policy: str = "greedy", steps: int | None = 1
         "P(VRBFN > it): the probability that a VRBFN run beats a run of that method on a task "
         "(Mann-Whitney), averaged over tasks. 95 % stratified bootstrap intervals (rliable, "
         f"{stats.REPS:,} resamples, each method's bootstrap seeded from {stats.BOOTSTRAP_SEED} and "
-        "its name); each method on the "
-        "seeds it has on all three tasks."
+        "its name); each method on the seeds it has on all three tasks."
     ]
     if missing:
         notes.append(
