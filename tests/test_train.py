@@ -4,6 +4,7 @@ import dataclasses
 import json
 import os
 import time
+import types
 from pathlib import Path
 
 import chex
@@ -275,6 +276,24 @@ def test_help_documents_fields(tmp_path):
     assert out.returncode == 0
     for flag in ("--env", "--seed", "--steps", "--eval-episodes", "--ppo.lr", "--vrbfn.num-fields"):
         assert flag in out.stdout
+
+
+def test_progress_lines_average_the_episodes_since_the_last_line():
+    plan = types.SimpleNamespace(num_updates=40, batch_steps=10)
+    lines = []
+    shown = T._Progress(plan, 0, False, lines.append)
+    ep = lambda r: {"return": r, "native_return": 10 * r, "length": 5}  # noqa: E731
+    row = lambda u: {"update": u, "env_steps": 10 * u, "steps_per_s": 100.0, "restarts": 0}  # noqa: E731
+    shown.show(row(1), [ep(1.0)])
+    shown.show(row(2), [ep(3.0), ep(5.0)])  # update 2 ends the first 5 % of 40: a line
+    shown.show(row(3), [ep(100.0)])
+    shown.show(row(4), [])  # the second line: only update 3's episode
+    shown.show(row(5), [])
+    shown.show(row(6), [])  # a line with no episode: said, not nan
+    assert len(lines) == 3 and not any("nan" in m for m in lines)
+    assert "return 3.000  native 30.00 over 3 episodes" in lines[0]
+    assert "return 100.000  native 1000.00 over 1 episode" in lines[1]
+    assert "no episode ended since the last line" in lines[2] and "update 6/40" in lines[2]
 
 
 def test_summary_reports_success_and_the_table_2_outcome():

@@ -299,11 +299,16 @@ class Resume(NamedTuple):
 
 
 class _Progress:
-    """A tqdm bar on a terminal (or when asked), else a log line every 5 % of the updates."""
+    """A tqdm bar on a terminal (or when asked), else a log line every 5 % of the updates.
+
+    Both show returns over the episodes that ended since the last line (the bar: the last 100),
+    not metrics.csv's per-update means: on a long-episode task most updates end no episode, and
+    one update's mean would read as nan."""
 
     def __init__(self, plan: C.Plan, start: int, progress: bool | None, log):
         self.total, self.batch, self.log = plan.num_updates, plan.batch_steps, log
         self.every = max(1, self.total // 20)
+        self.window: list[dict] = []
         self.bar = None
         if sys.stderr.isatty() if progress is None else progress:
             from tqdm import tqdm
@@ -316,21 +321,33 @@ class _Progress:
                 dynamic_ncols=True,
             )
 
-    def show(self, row: dict) -> None:
+    def _returns(self, eps: list[dict]) -> str:
+        if not eps:
+            return "no episode ended since the last line"
+        ret, nat = _mean([e["return"] for e in eps]), _mean([e["native_return"] for e in eps])
+        n = len(eps)
+        return f"return {ret:.3f}  native {nat:.2f} over {n} episode{'s' * (n != 1)}"
+
+    def show(self, row: dict, episodes: list[dict]) -> None:
+        """``episodes``: those that ended in update ``row["update"]`` (rollout.Collected's)."""
         done = row["update"]
+        self.window.extend(episodes)
         if self.bar is not None:
+            self.window = self.window[-100:]
             self.bar.update(self.batch)
-            self.bar.set_postfix(
-                ret=f"{row['return_mean']:.3f}",
-                native=f"{row['native_return_mean']:.1f}",
-                refresh=False,
-            )
+            if self.window:
+                self.bar.set_postfix(
+                    ret=f"{_mean([e['return'] for e in self.window]):.3f}",
+                    native=f"{_mean([e['native_return'] for e in self.window]):.1f}",
+                    refresh=False,
+                )
         elif done % self.every == 0 or done == self.total:
             self.log(
                 f"update {done}/{self.total}  steps {row['env_steps']:,}  "
-                f"return {row['return_mean']:.3f}  native {row['native_return_mean']:.2f}  "
+                f"{self._returns(self.window)}  "
                 f"{row['steps_per_s']:.0f} steps/s  restarts {row['restarts']}"
             )
+            self.window = []
 
     def close(self) -> None:
         if self.bar is not None:
@@ -403,7 +420,7 @@ def _loop(
                 row = _row(done, state, got, m, {**times, "learn": t_learn}, counts)
                 metrics_log.write(row)
                 snapshots.take(done, state, fixed)
-                shown.show(row)
+                shown.show(row, got.episodes)
                 if done % cfg.checkpoint_every == 0 or done == total:
                     save(done)
                     if done < total:
