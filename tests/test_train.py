@@ -295,6 +295,14 @@ def test_progress_lines_average_the_episodes_since_the_last_line():
     assert "return 100.000  native 1000.00 over 1 episode" in lines[1]
     assert "no episode ended since the last line" in lines[2] and "update 6/40" in lines[2]
 
+    bar = T._Progress(plan, 0, True, lines.append)  # the terminal's bar: the last 100 episodes
+    bar.show(row(1), [])
+    assert not bar.bar.postfix  # nothing ended yet: no nan shown
+    for u in range(2, 5):
+        bar.show(row(u), [ep(float(u))] * 60)
+    bar.close()
+    assert len(bar.window) == 100 and "ret=3.600" in bar.bar.postfix  # 40 of 3.0, 60 of 4.0
+
 
 def test_summary_reports_success_and_the_table_2_outcome():
     from vrbfn_jax import evaluate
