@@ -321,12 +321,11 @@ class _Progress:
                 dynamic_ncols=True,
             )
 
-    def _returns(self, eps: list[dict]) -> str:
-        if not eps:
-            return "no episode ended since the last line"
-        ret, nat = _mean([e["return"] for e in eps]), _mean([e["native_return"] for e in eps])
-        n = len(eps)
-        return f"return {ret:.3f}  native {nat:.2f} over {n} episode{'s' * (n != 1)}"
+    def _means(self) -> tuple[float, float] | None:
+        """The window's mean paper and native returns; None while it holds no episode."""
+        if not self.window:
+            return None
+        return tuple(_mean([e[k] for e in self.window]) for k in ("return", "native_return"))
 
     def show(self, row: dict, episodes: list[dict]) -> None:
         """``episodes``: those that ended in update ``row["update"]`` (rollout.Collected's)."""
@@ -335,16 +334,17 @@ class _Progress:
         if self.bar is not None:
             self.window = self.window[-100:]
             self.bar.update(self.batch)
-            if self.window:
-                self.bar.set_postfix(
-                    ret=f"{_mean([e['return'] for e in self.window]):.3f}",
-                    native=f"{_mean([e['native_return'] for e in self.window]):.1f}",
-                    refresh=False,
-                )
+            if means := self._means():
+                self.bar.set_postfix(ret=f"{means[0]:.3f}", native=f"{means[1]:.1f}", refresh=False)
         elif done % self.every == 0 or done == self.total:
+            n, means = len(self.window), self._means()
+            returns = (
+                f"return {means[0]:.3f}  native {means[1]:.2f} over {n} episode{'s' * (n != 1)}"
+                if means
+                else "no episode ended since the last line"
+            )
             self.log(
-                f"update {done}/{self.total}  steps {row['env_steps']:,}  "
-                f"{self._returns(self.window)}  "
+                f"update {done}/{self.total}  steps {row['env_steps']:,}  {returns}  "
                 f"{row['steps_per_s']:.0f} steps/s  restarts {row['restarts']}"
             )
             self.window = []
