@@ -47,6 +47,18 @@ def _share_compilations():
 _share_compilations()
 
 
+def _own_ray():
+    """The suite's sweeps start Ray clusters of their own, whatever cluster the shell that runs
+    ``make test`` has joined (the README's ``RAY_ADDRESS`` and token): a test must neither submit
+    cells to a user's cluster nor fail because that cluster is down. The tests of joining a
+    cluster start one and pass its address themselves."""
+    for name in ("RAY_ADDRESS", "RAY_AUTH_MODE", "RAY_AUTH_TOKEN", "RAY_AUTH_TOKEN_PATH"):
+        os.environ.pop(name, None)
+
+
+_own_ray()
+
+
 @contextlib.contextmanager
 def compile_log():
     """Collects the messages that JAX logs for each compilation inside the block."""
