@@ -207,10 +207,11 @@ else:
 
 # %%
 if cfg.method == "auto":
-    from vrbfn_jax import pretrain
+    from vrbfn_jax import kept, pretrain
 
     model = pretrain._model(cfg)
-    params = pretrain.load(cfg)
+    # The autoencoder its agent file names (kept in the cache by its sha256), else the cache's.
+    params = pretrain.load(cfg, kept.metadata(run.path).get("fixed"))
     pick = frames[:: max(1, len(frames) // 6)][:6]
     recon = np.clip(np.asarray(model.apply(params, jnp.asarray(pick))), 0, 1)
     fig, axes = plt.subplots(2, len(pick), figsize=(1.7 * len(pick), 3.6), squeeze=False)

@@ -1,6 +1,7 @@
 """The activation-map notebook runs headless, and its .py source and .ipynb agree."""
 
 import os
+import shutil
 from pathlib import Path
 
 import jupytext
@@ -31,7 +32,12 @@ def test_pair_in_sync(name):
 @pytest.mark.slow
 @pytest.mark.parametrize(
     "name, method",
-    [("activation_maps", None), ("trained_agent", "vrbfn"), ("trained_agent", "vrbfn_learned")],
+    [
+        ("activation_maps", None),
+        ("trained_agent", "vrbfn"),
+        ("trained_agent", "vrbfn_learned"),
+        ("trained_agent", "auto"),
+    ],
 )
 def test_notebook_runs(name, method, tmp_path, monkeypatch):
     monkeypatch.setenv("VRBFN_NOTEBOOK_SMALL", "1")
@@ -41,10 +47,13 @@ def test_notebook_runs(name, method, tmp_path, monkeypatch):
 
         from experiments.train import parse
         from tests.conftest import SMALL, quiet
+        from tests.test_methods import TINY_AUTO
         from vrbfn_jax import train as T
 
         args = [*SMALL, "--runs", str(tmp_path / "runs"), "--method", method]
-        T.train(parse(args), log=quiet, progress=False)
+        args += TINY_AUTO if method == "auto" else []
+        out = T.train(parse(args), log=quiet, progress=False)
+        shutil.rmtree(out.path / "checkpoints")  # the kept agent and config.json are enough
         monkeypatch.setenv("VRBFN_RUN_ARGS", json.dumps(args))
     monkeypatch.setenv("MPLBACKEND", "Agg")
     monkeypatch.chdir(tmp_path)  # vizdoom writes _vizdoom.ini into the working directory

@@ -56,8 +56,8 @@ def test_sparsity_study_on_a_trained_run(trained, capsys):
     assert {"commit", "dirty", "date", "wall_s", "command"} <= set(made)
     assert not (out.path / ".lock").exists()  # the study's lock is gone with it
 
-    # Pruning cuts exactly the dead inputs' rows from both heads.
-    run = E.load_trained(parse(args))
+    # Pruning cuts exactly the dead inputs' rows from both heads (the checkpoint has a critic).
+    run = E.load_trained(parse(args), from_checkpoint=True)
     dead = np.zeros(1002, bool)
     dead[::3] = True
     pruned = SP.prune(run.state, dead)

@@ -80,6 +80,11 @@ class Method(NamedTuple):
         None: trained with the heads, at theirs.
       fields: ``(trunk params, fixed) -> RBFParams``, the receptive fields as they stand (the
         VRBFN methods), or None.
+      keep: ``(fixed) -> (arrays, meta)``, what a kept agent file holds of the frozen params
+        (nested dicts of arrays, and JSON-able metadata); default: all of them.
+      restore: ``(arrays, meta, obs_shape) -> fixed``, the frozen params again from those.
+      acting_trunk: ``(trunk params) -> trunk params``, the part that acting reads (CNNauto:
+        the encoder's, not the decoder's); default: all of it.
     """
 
     name: str
@@ -89,6 +94,9 @@ class Method(NamedTuple):
     aux_coef: float = 0.0
     trunk_lr: float | None = None
     fields: Callable | None = None
+    keep: Callable = lambda fixed: (fixed, {})
+    restore: Callable = lambda arrays, meta, obs_shape: arrays
+    acting_trunk: Callable = lambda trunk: trunk
 
 
 def input_spec(method: Method, fixed, obs_shape) -> jax.ShapeDtypeStruct:
@@ -133,21 +141,39 @@ def vrbfn(cfg, frames: Callable[[], np.ndarray] | None = None) -> Method:
     gives the frames on which dark fields are found (for ``prune`` and ``regenerate``)."""
     draw = _field_draw(cfg, frames)
 
-    def init(key: jax.Array, obs_shape: tuple[int, int, int]) -> Drawn:
-        h, w, c = obs_shape
-        rbf, report = draw(key, c)
+    def settle(rbf: extract.RBFParams, obs_shape: tuple[int, int, int]) -> dict:
+        """The fixed params of fields ``rbf``: with their masks (and tiles) at the frame size."""
+        h, w, _ = obs_shape
         m = extract.masks(rbf, h, w)
         if cfg.tile:
-            fixed = {"rbf": rbf, "masks": m, "tiles": extract.tiles(rbf, m, h, w, cfg.tile)}
-            return Drawn(fixed, report=report)
-        return Drawn({"rbf": rbf, "masks": m}, report=report)
+            return {"rbf": rbf, "masks": m, "tiles": extract.tiles(rbf, m, h, w, cfg.tile)}
+        return {"rbf": rbf, "masks": m}
+
+    def init(key: jax.Array, obs_shape: tuple[int, int, int]) -> Drawn:
+        rbf, report = draw(key, obs_shape[-1])
+        return Drawn(settle(rbf, obs_shape), report=report)
 
     def features(fixed: dict, frames: jax.Array) -> jax.Array:
         if "tiles" in fixed:
             return extract.extract_tiled(fixed["rbf"], fixed["tiles"], frames)
         return extract.extract(fixed["rbf"], fixed["masks"], frames)
 
-    return Method("vrbfn", init, features, fields=lambda trunk, fixed: fixed["rbf"])
+    # The fields alone are kept (1002 x 2 x 5 floats); their masks, 16 MB, follow from them.
+    def keep(fixed: dict) -> tuple[dict, dict]:
+        return {"rbf": fixed["rbf"]._asdict()}, {}
+
+    def restore(arrays: dict, meta: dict, obs_shape) -> dict:
+        rbf = extract.RBFParams(**{k: jnp.asarray(v) for k, v in arrays["rbf"].items()})
+        return settle(rbf, obs_shape)
+
+    return Method(
+        "vrbfn",
+        init,
+        features,
+        fields=lambda trunk, fixed: fixed["rbf"],
+        keep=keep,
+        restore=restore,
+    )
 
 
 def vrbfn_learned(cfg, frames: Callable[[], np.ndarray] | None = None) -> Method:
@@ -179,25 +205,55 @@ def cnn_rdm(std: float) -> Method:
 def cnn_trainable(name: str, recon_coef: float, obs_size: int) -> Method:
     """cnn (the encoder trained end to end) or cnn_auto (plus a decoder and its MSE)."""
     side = cnn.latent_side(obs_size)
-    trunk = cnn.ConvAuto(side) if name == "cnn_auto" else cnn.ConvTrunk()
-    return Method(name, lambda key, obs_shape: Drawn({}), _identity, trunk, recon_coef)
+    if name == "cnn_auto":
+        encoder = lambda p: {"params": {"encoder": p["params"]["encoder"]}}  # noqa: E731
+        trunk = cnn.ConvAuto(side)
+        return Method(name, _drawn_nothing, _identity, trunk, recon_coef, acting_trunk=encoder)
+    return Method(name, _drawn_nothing, _identity, cnn.ConvTrunk(), recon_coef)
 
 
-def auto(load: Callable[[], dict], latent: int, obs_size: int) -> Method:
-    """The pre-trained autoencoder's ``latent``-d code, frozen. ``load()`` gives its params."""
+def _drawn_nothing(key, obs_shape) -> Drawn:
+    return Drawn({})
+
+
+def auto(
+    load: Callable[..., dict],
+    latent: int,
+    obs_size: int,
+    names: Callable[[], dict] | None = None,
+) -> Method:
+    """The pre-trained autoencoder's ``latent``-d code, frozen. ``load(meta=None)`` gives its
+    params (those of the pretraining cache that ``meta``, from ``names()``, names)."""
     ae = cnn.AutoEncoder(latent, cnn.latent_side(obs_size))
 
     def features(fixed, frames):
         return ae.apply(fixed, frames, method=cnn.AutoEncoder.encode)
 
-    return Method("auto", lambda key, obs_shape: Drawn(load()), features)
+    # The autoencoder is kept once, in its pretraining cache, which the agent file names.
+    def keep(fixed):
+        return {}, (names() if names is not None else {})
+
+    return Method(
+        "auto",
+        lambda key, obs_shape: Drawn(load()),
+        features,
+        keep=keep,
+        restore=lambda arrays, meta, obs_shape: load(meta),
+    )
 
 
 def resnet_method(load: Callable[[], dict]) -> Method:
-    """torchvision's ResNet18 with the user's ImageNet weights, frozen: 512 pooled features."""
+    """torchvision's ResNet18 with the user's ImageNet weights, frozen: 512 pooled features
+    (the user's weights file, not the agent file, holds them)."""
     from vrbfn_jax import resnet
 
-    return Method("resnet", lambda key, obs_shape: Drawn(load()), resnet.features)
+    return Method(
+        "resnet",
+        lambda key, obs_shape: Drawn(load()),
+        resnet.features,
+        keep=lambda fixed: ({}, {}),
+        restore=lambda arrays, meta, obs_shape: load(),
+    )
 
 
 def make_method(cfg, frames: Callable[[], np.ndarray] | None = None) -> Method:
@@ -216,7 +272,12 @@ def make_method(cfg, frames: Callable[[], np.ndarray] | None = None) -> Method:
     if name == "auto":
         from vrbfn_jax import pretrain  # loaded only when the extractor is drawn (init)
 
-        return auto(lambda: pretrain.load(cfg), cfg.auto.latent, cfg.obs_size)
+        return auto(
+            lambda meta=None: pretrain.load(cfg, meta),
+            cfg.auto.latent,
+            cfg.obs_size,
+            names=lambda: pretrain.names(cfg),
+        )
     if name == "resnet":
         from vrbfn_jax import resnet
 
@@ -244,6 +305,8 @@ class Acting(NamedTuple):
         (``ppo.acting_state``); they take an unprepared state too, only slower.
       policy_step: ``(state, fixed, frames, key, step) -> (action, log_prob, value, inputs)``,
         the action sampled with key ``fold_in(key, step)``.
+      sample_step: ``(state, fixed, frames, key, step) -> action``, that action from the actor
+        alone (the sampled evaluation; a kept agent has no critic).
       value_of: ``(state, fixed, frames) -> value f32[B]``.
       greedy_step: ``(state, fixed, frames) -> action``, the most probable one.
       heads_input: ``(state, fixed, frames) -> f32[B, F]``, what the heads read (the studies).
@@ -253,6 +316,7 @@ class Acting(NamedTuple):
     actions: jax.ShapeDtypeStruct
     prepare: Callable
     policy_step: Callable
+    sample_step: Callable
     value_of: Callable
     greedy_step: Callable
     heads_input: Callable
@@ -262,6 +326,11 @@ def _policy_step(method, learner, state, fixed, frames, key, step):
     x = method.features(fixed, frames)
     action, log_prob, value = learner.act(state, x, jax.random.fold_in(key, step))
     return action, log_prob, value, x
+
+
+def _sample_step(method, learner, state, fixed, frames, key, step):
+    x = method.features(fixed, frames)
+    return learner.act_sampled(state, x, jax.random.fold_in(key, step))
 
 
 def _value_of(method, learner, state, fixed, frames):
@@ -291,6 +360,7 @@ def acting(method: Method, learner: ppo.Learner, fixed, obs_shape) -> Acting:
         actions=action,
         prepare=functools.partial(learner.acting_state, obs_shape=tuple(obs_shape)),
         policy_step=bind(_policy_step),
+        sample_step=bind(_sample_step),
         value_of=bind(_value_of),
         greedy_step=bind(_greedy_step),
         heads_input=bind(_heads_input),
@@ -344,6 +414,14 @@ def build(plan) -> Agent:
     steps = acting(method, learner, drawn.fixed, plan.obs_shape)
     state = learner.init(k_init, steps.inputs.shape, steps.inputs.dtype, drawn.trunk)
     return Agent(method, learner, drawn.fixed, state, k_loop, steps, drawn.report)
+
+
+def assemble(plan, fixed, state: ppo.TrainState) -> Agent:
+    """The agent of ``plan`` around given ``fixed`` params and ``state`` (a kept agent's, say:
+    ``vrbfn_jax.kept``), without drawing the extractor or initialising the heads."""
+    method, learner = _method_and_learner(plan)
+    steps = acting(method, learner, fixed, plan.obs_shape)
+    return Agent(method, learner, fixed, state, keys(plan.cfg.seed)[2], steps)
 
 
 def acting_of(plan, fixed) -> Acting:

@@ -221,6 +221,10 @@ class ConvAuto(nn.Module):
         self.encoder = Encoder(relu_out=False)
         self.decoder = Decoder(self.side)
 
+    def encode(self, frames: jax.Array) -> jax.Array:
+        """``frames -> latent [..., 576]``: what acting reads, from the encoder's params alone."""
+        return self.encoder(frames)
+
     def __call__(self, frames: jax.Array) -> tuple[jax.Array, jax.Array]:
         latent = self.encoder(frames)
         return latent, reconstruction_loss(self.decoder(latent), frames)

@@ -4,8 +4,9 @@ Place in the data flow: a trained agent's jitted steps (``agent.Acting``), or un
 actions -> **test episodes** on their own envs -> the summary that ``eval.json`` holds. Each env
 runs a fixed quota of episodes, so that short episodes are not over-counted (taking the first k
 episodes to finish from N parallel envs would favour them). A finished run directory is
-restored from its last checkpoint here (:func:`load_trained`), for the studies and for
-:func:`reevaluate`; the host loop (``train``) evaluates the agent it has just trained.
+loaded here from its kept agent file, or from its last checkpoint (:func:`load_trained`), for
+the studies and for :func:`reevaluate`; the host loop (``train``) evaluates the agent it has
+just trained.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ import numpy as np
 
 from vrbfn_jax import agent as A
 from vrbfn_jax import config as C
-from vrbfn_jax import lock, ppo, record, rundir
+from vrbfn_jax import kept, lock, ppo, record, rundir
 from vrbfn_jax.envs.vector import VectorEnv
 
 # Training env seeds derive from SeedSequence([seed, 0, update]); evaluation's from this branch.
@@ -117,7 +118,7 @@ def run_eval(plan, acting, state: ppo.TrainState, fixed, key, see=None) -> dict:
     if plan.cfg.eval_policy == "greedy":
         act = lambda frames, t: acting.greedy_step(state, fixed, frames)
     else:
-        act = lambda frames, t: acting.policy_step(state, fixed, frames, k_eval, jnp.int32(t))[0]
+        act = lambda frames, t: acting.sample_step(state, fixed, frames, k_eval, jnp.int32(t))
     policy = act if see is None else (lambda frames, t: act(see(frames, t), t))
     return test_episodes(plan, policy, plan.cfg.eval_policy)
 
@@ -185,9 +186,11 @@ def hold_trained(cfg: C.TrainConfig, log=print):
     return lock.hold(rundir.run_path(C.validate(cfg)), cfg.break_lock, log)
 
 
-def load_trained(cfg: C.TrainConfig) -> Trained:
-    """The fully trained run of ``cfg`` from its last checkpoint; a missing, different or
-    unfinished run is a ConfigError."""
+def load_trained(cfg: C.TrainConfig, from_checkpoint: bool = False) -> Trained:
+    """The fully trained run of ``cfg``: its kept agent (``agent.safetensors``, which needs
+    nothing else of the run but ``config.json``), else its last checkpoint (a run trained
+    before agents were kept; ``from_checkpoint``: that one even where a kept agent is there).
+    A missing, different or unfinished run, or one with neither, is a ConfigError."""
     plan = C.resolve(cfg)
     cfg = plan.cfg
     path = rundir.run_path(cfg)
@@ -198,6 +201,17 @@ def load_trained(cfg: C.TrainConfig) -> Trained:
         raise C.ConfigError(f"{path} holds a different config ({'; '.join(diffs)})")
     if cfg.method == "random":
         raise C.ConfigError("METHOD=random has no trained agent to evaluate or study")
+    if not from_checkpoint and (path / kept.FILE).exists():
+        try:
+            agent = kept.read(path, plan)
+        except kept.KeptError as err:
+            raise C.ConfigError(str(err)) from None
+        return Trained(path, plan, agent, agent.state, agent.fixed, agent.key)
+    if not (path / "checkpoints").is_dir():
+        raise C.ConfigError(
+            f"{path} has neither {kept.FILE} (the kept agent) nor checkpoints/: no agent to act "
+            f"with; copy its {kept.FILE} there, or train it again with experiments.train"
+        )
     agent = A.build(plan)
     ckpt = rundir.Checkpoints(path)
     try:
@@ -223,3 +237,45 @@ def reevaluate(cfg: C.TrainConfig, log=print) -> tuple[Path, dict]:
         out = record.write_json(path / f"eval_{cfg.eval_policy}.json", ev, stamp)
     log(f"eval: {format_eval(ev)}\nwrote {out}")
     return out, ev
+
+
+def keep_from_checkpoint(cfg: C.TrainConfig, log=print) -> Path:
+    """Writes ``agent.safetensors`` for a run trained before agents were kept, from its last
+    checkpoint (a run trained now writes its own at the end of training)."""
+    stamp = record.begin()
+    with hold_trained(cfg, log):
+        run = load_trained(cfg, from_checkpoint=True)
+        out = kept.write(run.path, run.plan, run.agent.method, run.state, run.fixed, stamp)
+    log(f"wrote {out} ({out.stat().st_size:,} bytes)")
+    return out
+
+
+def same_episodes(a: dict, b: dict) -> list[str]:
+    """The fields where two evaluations' summaries differ, but for their wall time."""
+    return sorted(k for k in {*a, *b} - {"wall_s"} if a.get(k) != b.get(k))
+
+
+def verify_kept(cfg: C.TrainConfig, log=print) -> list[str]:
+    """Runs a run's test episodes again from its kept agent alone, with each policy that it has
+    an evaluation of (``eval.json``, ``eval_sample.json``), and returns what differs from those
+    (nothing: the kept agent is the trained one, on this machine type)."""
+    import dataclasses
+
+    out = []
+    with hold_trained(cfg, log):
+        run = load_trained(cfg)
+        for name, policy in (("eval.json", None), ("eval_sample.json", "sample")):
+            saved = read_eval(run.path, name)
+            if saved is None:
+                continue
+            policy = policy or saved["policy"]
+            again = dataclasses.replace(
+                cfg, eval_policy=policy, eval_episodes=int(saved["episodes"])
+            )
+            plan = C.resolve(again)
+            ev = run_eval(plan, run.agent.acting, run.state, run.fixed, run.key)
+            diffs = same_episodes(saved, ev)
+            verdict = "differs in " + ", ".join(diffs) if diffs else "the same"
+            log(f"{run.path / name}: {verdict}")
+            out += [f"{name}: {d}" for d in diffs]
+    return out

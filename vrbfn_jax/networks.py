@@ -79,6 +79,17 @@ def embed(trunk: nn.Module | None, trunk_params, obs: jax.Array) -> tuple[jax.Ar
     return trunk.apply(trunk_params, obs)
 
 
+def latent(trunk: nn.Module | None, trunk_params, obs: jax.Array) -> jax.Array:
+    """The heads' input alone, for acting: :func:`embed`'s first, through ``trunk.encode`` where
+    the trunk has one. Such a trunk's auxiliary loss reads parts that acting neither runs nor
+    keeps (CNNauto's decoder), so a kept agent holds the encoder's params only."""
+    if trunk is None:
+        return obs
+    if hasattr(trunk, "encode"):
+        return trunk.apply(trunk_params, obs, method="encode")
+    return trunk.apply(trunk_params, obs)[0]
+
+
 def param_count(tree) -> int:
     return int(sum(np.prod(x.shape) for x in jax.tree.leaves(tree)))
 

@@ -266,7 +266,7 @@ def acting_state(parts: Parts, state: TrainState, obs_shape: tuple[int, ...]) ->
 
 def act(parts: Parts, state: TrainState, obs: jax.Array, key: jax.Array):
     """``obs[B, ...] -> (action[B], log_prob f32[B], value f32[B])``, the action sampled."""
-    x, _ = nets.embed(parts.trunk, state.params.trunk, obs)
+    x = nets.latent(parts.trunk, state.params.trunk, obs)
     out = parts.networks.actor.apply(state.params.actor, x)
     std = std_at(parts, state.update_step)
     action = nets.sample(parts.spec, out, std, key)
@@ -274,21 +274,29 @@ def act(parts: Parts, state: TrainState, obs: jax.Array, key: jax.Array):
     return action, nets.log_prob(parts.spec, out, std, action), value
 
 
+def act_sampled(parts: Parts, state: TrainState, obs: jax.Array, key: jax.Array) -> jax.Array:
+    """``obs[B, ...] -> action[B]``, sampled as :func:`act` samples it (the same key gives the
+    same action), from the actor alone: a kept agent has no critic (``vrbfn_jax.kept``)."""
+    x = nets.latent(parts.trunk, state.params.trunk, obs)
+    out = parts.networks.actor.apply(state.params.actor, x)
+    return nets.sample(parts.spec, out, std_at(parts, state.update_step), key)
+
+
 def act_greedy(parts: Parts, state: TrainState, obs: jax.Array) -> jax.Array:
     """``obs[B, ...] -> action[B]``, the most probable action (the paper's evaluation)."""
-    x, _ = nets.embed(parts.trunk, state.params.trunk, obs)
+    x = nets.latent(parts.trunk, state.params.trunk, obs)
     return nets.mode(parts.spec, parts.networks.actor.apply(state.params.actor, x))
 
 
 def value(parts: Parts, state: TrainState, obs: jax.Array) -> jax.Array:
     """``obs[B, ...] -> V f32[B]``."""
-    x, _ = nets.embed(parts.trunk, state.params.trunk, obs)
+    x = nets.latent(parts.trunk, state.params.trunk, obs)
     return parts.networks.critic.apply(state.params.critic, x)[..., 0]
 
 
 def heads_input(parts: Parts, state: TrainState, obs: jax.Array) -> jax.Array:
     """``obs[B, ...] -> f32[B, F]``, what the heads read: the trunk's latent, or ``obs``."""
-    return nets.embed(parts.trunk, state.params.trunk, obs)[0].astype(jnp.float32)
+    return nets.latent(parts.trunk, state.params.trunk, obs).astype(jnp.float32)
 
 
 def minibatch_step(parts: Parts, carry, data: dict):
@@ -413,6 +421,8 @@ class Learner(NamedTuple):
       parts: what they are bound to (:class:`Parts`).
       init: ``(key, obs_shape, obs_dtype, trunk_params=None) -> TrainState``.
       act: ``(state, obs[B, ...], key) -> (action[B], log_prob f32[B], value f32[B])``, sampled.
+      act_sampled: ``(state, obs[B, ...], key) -> action[B]``, as ``act`` samples it, from the
+        actor alone (sampled evaluation).
       act_greedy: ``(state, obs[B, ...]) -> action[B]``, the most probable action (evaluation).
       value: ``(state, obs[B, ...]) -> f32[B]``.
       embed: ``(state, obs[B, ...]) -> f32[B, F]``, the heads' input (the trunk's latent, or the
@@ -427,6 +437,7 @@ class Learner(NamedTuple):
     init: Callable
     acting_state: Callable
     act: Callable
+    act_sampled: Callable
     act_greedy: Callable
     value: Callable
     embed: Callable
@@ -510,6 +521,7 @@ def make_learner(
         init=bind(init, parts),
         acting_state=jax.jit(bind(acting_state, parts), static_argnames="obs_shape"),
         act=jax.jit(bind(act, parts)),
+        act_sampled=jax.jit(bind(act_sampled, parts)),
         act_greedy=jax.jit(bind(act_greedy, parts)),
         value=jax.jit(bind(value, parts)),
         embed=jax.jit(bind(heads_input, parts)),

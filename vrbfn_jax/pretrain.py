@@ -9,7 +9,9 @@ made with: a different config is refused, as a run directory's), ``frames.npy`` 
 kept so an interrupted pretraining resumes without gathering again), Orbax ``checkpoints/`` (one
 per epoch, all kept: pretraining resumes from the last, and a config that stops sooner loads its
 own), ``losses.json`` (the loss history and the epoch used), ``loss.png`` (train and held-out
-reconstruction MSE) and ``reconstructions.png`` (the paper's Figure 11).
+reconstruction MSE), ``reconstructions.png`` (the paper's Figure 11) and, once an auto run has
+kept its agent, ``autoencoder.safetensors``: the autoencoder at the pass used, which every auto
+agent file of the cache names by its sha256 (the agents keep their heads alone).
 
 How long: passes until the held-out MSE gains less than ``auto.plateau`` in one, at most
 ``auto.epochs`` (:func:`stop_epoch`).
@@ -22,6 +24,7 @@ minibatch order from ``jax.random.key(k)``.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import sys
 import time
@@ -31,6 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from flax import traverse_util
 
 from vrbfn_jax import cnn, lock, record, rundir
 from vrbfn_jax import config as C
@@ -329,9 +333,11 @@ def _pretrain(cfg: C.TrainConfig, path, frames, train_idx, val_idx, log, use_bar
     return model, params, history, used
 
 
-def load(cfg: C.TrainConfig) -> dict:
-    """The pre-trained autoencoder's params at :func:`stop_epoch` (:func:`ensure` must have run)."""
-    path = cache_path(cfg)
+KEPT = "autoencoder.safetensors"
+
+
+def _pass_params(cfg: C.TrainConfig, path: Path) -> dict:
+    """The params of the pass :func:`stop_epoch` chooses, from the cache's checkpoints."""
     done = _read_losses(path)
     used = None if done is None else stop_epoch(done["heldout"], cfg.auto.epochs, cfg.auto.plateau)
     if used is None:
@@ -343,6 +349,52 @@ def load(cfg: C.TrainConfig) -> dict:
     finally:
         ckpt.close()
     return tree["params"]
+
+
+def _sha256(f: Path) -> str:
+    return hashlib.sha256(f.read_bytes()).hexdigest()
+
+
+def names(cfg: C.TrainConfig) -> dict:
+    """What an auto agent file records of the autoencoder it was trained with: its cache
+    (relative to the runs folder) and the sha256 of the cache's ``autoencoder.safetensors``,
+    the whole autoencoder (encoder and decoder) at the pass used, written here if missing."""
+    path = cache_path(cfg)
+    f = path / KEPT
+    if not f.exists():
+        from safetensors.numpy import save
+
+        flat = traverse_util.flatten_dict(_pass_params(cfg, path), sep="/")
+        record.write_text(f, save({k: np.asarray(v) for k, v in flat.items()}))
+    rel = path.relative_to(Path(cfg.runs).resolve())
+    return {"pretrained": rel.as_posix(), "sha256": _sha256(f)}
+
+
+def _find(cfg: C.TrainConfig, named: dict) -> Path:
+    """The cache that holds the autoencoder ``named`` (:func:`names`): the one it names, or a
+    sibling with the same file (a cache renamed when committed, ``seed0-<machine type>``)."""
+    home = cache_path(cfg)
+    for path in [home, *sorted(home.parent.glob("*"))]:
+        f = path / KEPT
+        if f.is_file() and _sha256(f) == named["sha256"]:
+            return f
+    raise C.ConfigError(
+        f"the autoencoder this agent was trained with ({named['pretrained']}/{KEPT}, sha256 "
+        f"{named['sha256'][:12]}) is in no cache under {home.parent}; copy that cache there"
+    )
+
+
+def load(cfg: C.TrainConfig, named: dict | None = None) -> dict:
+    """The pre-trained autoencoder's params at :func:`stop_epoch` (:func:`ensure` must have
+    run), or, given ``named`` (an agent file's record, :func:`names`), those of the cache that
+    holds exactly that autoencoder."""
+    if not named:
+        return _pass_params(cfg, cache_path(cfg))
+    from safetensors.numpy import load_file
+
+    flat = load_file(str(_find(cfg, named)))
+    tree = traverse_util.unflatten_dict({tuple(k.split("/")): v for k, v in flat.items()})
+    return jax.tree.map(jnp.asarray, tree)
 
 
 def _plot(

@@ -4,7 +4,8 @@ Place in the data flow: the top. One call of :func:`train` resolves the config o
 (``config.resolve``), builds the agent (``agent.build``) and runs (or resumes, or reports) one
 run directory: per update, one rollout from :mod:`vrbfn_jax.rollout` (in this process or in
 actor processes, ``cfg.actors``), one jitted ``update``, a metrics row, and a checkpoint every
-``checkpoint_every`` updates; then the test episodes (:mod:`vrbfn_jax.evaluate`). Everything
+``checkpoint_every`` updates; then the agent kept (:mod:`vrbfn_jax.kept`) and the test
+episodes (:mod:`vrbfn_jax.evaluate`). Everything
 random derives from ``cfg.seed``:
 
 - ``jax.random.key(seed)`` splits into the extractor's key, the heads' init key and the loop key;
@@ -29,7 +30,7 @@ import jax
 import numpy as np
 
 from vrbfn_jax import agent as A
-from vrbfn_jax import bridge, evaluate, lock, ppo, record, rollout, rundir
+from vrbfn_jax import bridge, evaluate, kept, lock, ppo, record, rollout, rundir
 from vrbfn_jax import config as C
 
 
@@ -208,6 +209,7 @@ def _train(cfg: C.TrainConfig, path: Path, stamp: record.Stamp, log, progress) -
     if status != "finished":
         return Outcome(status, path, None)
 
+    kept.write(path, plan, agent.method, state, resume.fixed, stamp)
     rows = rundir.read_metrics(path)
     _plot_curve(path, rows, cfg)
     ev = None

@@ -66,7 +66,7 @@ def inactive(x: np.ndarray, tau: float) -> np.ndarray:
 
 def prune(state, dead: np.ndarray):
     """``state`` with the rows of the actor's and critic's first layers for ``dead`` inputs
-    set to zero: those inputs no longer reach either head."""
+    set to zero: those inputs no longer reach either head (a kept agent has no critic)."""
     keep = jnp.asarray(~dead, jnp.float32)[:, None]
 
     def cut(params):
@@ -77,7 +77,8 @@ def prune(state, dead: np.ndarray):
         return {**params, "params": inner}
 
     p = state.params
-    return state.replace(params=p.replace(actor=cut(p.actor), critic=cut(p.critic)))
+    critic = cut(p.critic) if p.critic else p.critic
+    return state.replace(params=p.replace(actor=cut(p.actor), critic=critic))
 
 
 def extractor(cfg: C.TrainConfig, run: E.Trained, seed: int, obs_shape) -> dict:
