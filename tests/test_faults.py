@@ -6,6 +6,9 @@ writer), never through a mode of the library.
 
 import errno
 import json
+import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import chex
@@ -14,7 +17,7 @@ import pytest
 
 from experiments import sweep as S
 from experiments import train as cli
-from tests.conftest import final_params, numbers
+from tests.conftest import ROOT, final_params, numbers, run_cli
 from vrbfn_jax import record, rundir
 from vrbfn_jax import train as T
 
@@ -182,3 +185,80 @@ def test_a_sweep_cell_with_a_damaged_file_shows_that_line(tmp_path):
     (result,) = S.sweep(cfg, [], log=logs.append)
     assert result.status == "failed" and f"{path / 'config.json'} is unreadable" in result.error
     assert any(f"| {cell} | failed: {result.error} |" in m for m in logs)
+
+
+# -- a real full disk: a 3 MB tmpfs ------------------------------------------------------------
+
+RACE = """
+import shutil, sys, time
+from pathlib import Path
+import jax.numpy as jnp, numpy as np
+from vrbfn_jax import rundir
+
+root = Path(sys.argv[1])
+# 200 arrays of 64 kB: a 13 MB tree, whose save fails with many of its writes still in flight.
+tree = {f"a{i}": jnp.asarray(np.random.default_rng(i).random((16, 1024), np.float32))
+        for i in range(200)}
+for k in range(int(sys.argv[2])):
+    ck = rundir.Checkpoints(root / f"r{k}")
+    try:
+        ck.save(1, tree, {"update": 1})
+        raise SystemExit("the save did not fail")
+    except rundir.RunIOError as err:
+        assert "no space left on the device" in str(err), err
+    ck.close()
+    shutil.rmtree(root / f"r{k}")
+time.sleep(1.0)  # TensorStore's late callbacks would print by now
+print("done")
+"""
+
+
+@pytest.fixture
+def tmpfs_3mb(tmp_path):
+    """A real 3 MB tmpfs, unmounted after the test; skipped where mounting one is not allowed."""
+    d = tmp_path / "tmpfs"
+    d.mkdir()
+    mount = ["mount", "-t", "tmpfs", "-o", "size=3m", "tmpfs", str(d)]
+    try:
+        got = subprocess.run(mount, capture_output=True, text=True, timeout=30)
+    except (OSError, subprocess.TimeoutExpired) as err:
+        pytest.skip(f"cannot mount a tmpfs here ({err})")
+    if got.returncode:
+        why = got.stderr.strip() or f"mount exited {got.returncode}"
+        pytest.skip(f"cannot mount a tmpfs here (needs root and CAP_SYS_ADMIN): {why}")
+    yield d
+    subprocess.run(["umount", "-l", str(d)], capture_output=True, timeout=30)
+
+
+@pytest.mark.slow
+def test_failed_saves_on_a_full_tmpfs_leave_no_late_tracebacks(tmpfs_3mb):
+    # Orbax closed each save's event loop with writes in flight: without the drain, these 20
+    # failed saves printed 65 to 123 "Event loop is closed" tracebacks after their errors.
+    got = subprocess.run(
+        [sys.executable, "-c", RACE, str(tmpfs_3mb), "20"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=300,
+    )
+    assert got.returncode == 0 and got.stdout.strip() == "done", got.stderr[-2000:]
+    assert "Traceback" not in got.stderr and "Event loop is closed" not in got.stderr, got.stderr
+
+
+@pytest.mark.slow
+def test_a_full_tmpfs_prints_one_line_every_time_then_the_command_resumes(tmp_path, tmpfs_3mb):
+    args = _args(tmpfs_3mb)
+    path = rundir.run_path(cli.parse(args))
+    for i in range(3):  # the race showed in one run of three
+        shutil.rmtree(tmpfs_3mb / "hgs", ignore_errors=True)
+        got = run_cli(args, tmp_path / f"try{i}")
+        assert got.returncode == 1, got.stderr
+        lines = got.stderr.strip().splitlines()
+        assert len(lines) == 1 and "Traceback" not in got.stderr, got.stderr
+        assert lines[0].startswith("error: no space left on the device while saving the checkpoint")
+    # The space freed (the tmpfs grown), the same command resumes and finishes.
+    grow = ["mount", "-o", "remount,size=256m", str(tmpfs_3mb)]
+    subprocess.run(grow, check=True, capture_output=True, timeout=30)
+    got = run_cli(args, tmp_path / "resumed")
+    assert got.returncode == 0, got.stderr
+    assert (path / "eval.json").exists() and (path / "agent.safetensors").exists()

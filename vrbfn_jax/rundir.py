@@ -7,6 +7,7 @@ counters as JSON beside it.
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import csv
 import errno
@@ -303,6 +304,47 @@ def _quiet_failures():
             yield
     finally:
         absl.setLevel(level)
+
+
+# How long a failed save's writes still in flight get to finish before their event loop closes.
+DRAIN_S = 30.0
+
+
+def _run_sync_drained(coro):
+    """Orbax's ``asyncio_utils._run_sync_via_new_loop`` (each synchronous save's coroutine on an
+    event loop of its own, closed after it), but the loop closes only once every task on it has
+    finished. When one write of a save fails (a full disk), the save's coroutine raises while
+    its other TensorStore writes are still in flight; their completion callbacks, from
+    TensorStore's threads, then post to a loop that Orbax has closed, and each prints a
+    traceback (``RuntimeError: Event loop is closed``) after the save's error has been
+    reported. Waiting for them (each ends at once: it writes or fails) ends those callbacks
+    on the open loop. A task still pending after ``DRAIN_S`` is cancelled."""
+    loop = asyncio.new_event_loop()
+    try:
+        asyncio.set_event_loop(loop)
+        return loop.run_until_complete(coro)
+    finally:
+        pending = asyncio.all_tasks(loop)
+        if pending:
+            _, late = loop.run_until_complete(asyncio.wait(pending, timeout=DRAIN_S))
+            for task in late:
+                task.cancel()
+            if late:
+                loop.run_until_complete(asyncio.gather(*late, return_exceptions=True))
+        asyncio.set_event_loop(None)
+        loop.close()
+
+
+def _drain_failed_saves() -> None:
+    """Installs :func:`_run_sync_drained` in Orbax, where this Orbax has the function it
+    replaces (0.12: ``asyncio_utils._run_sync_via_new_loop``, which ``run_sync`` calls)."""
+    from orbax.checkpoint._src import asyncio_utils
+
+    if callable(getattr(asyncio_utils, "_run_sync_via_new_loop", None)):
+        asyncio_utils._run_sync_via_new_loop = _run_sync_drained
+
+
+_drain_failed_saves()
 
 
 class CheckpointError(RuntimeError):
