@@ -82,10 +82,12 @@ sweep: $(STAMP)
 	    --steps $(STEPS) --eval-episodes $(EVAL_EPISODES) --runs $(RUNS) \
 	    --cpus-per-cell $(CPUS_PER_CELL) -- $(TRAIN_ARGS)
 
-# The paper's tables and figures from the run directories under results/ (and TABLE_ROOTS).
+# The paper's tables and figures from the run directories under results/ (and TABLE_ROOTS), then
+# the README's result blocks from them (experiments/reports/readme.py).
 tables: $(STAMP)
 	$(PY) -m experiments.aggregate --roots results $(TABLE_ROOTS)
 	$(PY) -m experiments.aggregate --roots results $(TABLE_ROOTS) --policy sample
+	$(VENV)/bin/cog -I . -r README.md   # the README's result blocks, from the tables just made
 
 bench: $(STAMP)
 	$(PY) -m experiments.bench.extract

@@ -1,12 +1,13 @@
 """Intervals for few seeds (``experiments.reports.stats``, on rliable) against what they must be."""
 
+import json
 import math
 
 import numpy as np
 import pytest
 import scipy.stats
 
-from experiments.reports import stats, tables
+from experiments.reports import figures, stats, tables
 from tests.conftest import fixture_run
 
 
@@ -65,3 +66,55 @@ def test_table1_across_normalises_by_the_papers_numbers(tmp_path):
     # with K ~ Binomial(6, 1/2): its 2.5 % and 97.5 % quantiles are K = 1 and K = 5.
     assert "| VRBFN | 0.75 [0.50, 1.00] | 0.75 [0.58, 0.92] | - | 2 on each task |" in t.markdown()
     assert "CNN (seeds per task: dtc 0, hgs 1, mwh 0" in t.markdown()
+
+
+def _outcome(root, env, method, seed, value):
+    path = fixture_run(root, env, method, seed, [value])
+    ev = json.loads((path / "eval.json").read_text())
+    ev["outcome"] = ev["native_return"]  # reach's column is the +-1 outcome
+    (path / "eval.json").write_text(json.dumps(ev))
+
+
+def test_table2_across_normalises_between_our_random_cell_and_the_papers_vrbfn(tmp_path):
+    root = tmp_path / "results"
+    ours = {"loc": -0.4, "reach": -1.0}  # the paper has no random row for its PyBullet tasks
+    for seed, frac in ((0, 1.0), (1, 0.5)):
+        for env in tables.ENVS_T2:
+            v = tables.PAPER[env]["vrbfn"][0]
+            _outcome(root, env, "vrbfn", seed, ours[env] + frac * (v - ours[env]))
+            _outcome(root, env, "random", seed, ours[env])
+    t = tables.table2_across(tables.find_runs([root]))
+    assert t.rows == ("vrbfn", "random")
+    assert t.cells["vrbfn"]["mean"]["value"] == pytest.approx(0.75)
+    assert t.cells["random"]["mean"]["value"] == pytest.approx(0.0, abs=1e-12)
+    assert "0 is our random-action cell's seeds' mean" in t.markdown()
+    # Without a random-action cell on a task there is nothing to normalise by: no row.
+    assert tables.table2_across(tables.find_runs([root / "loc"])).rows == ()
+
+
+def test_a_cell_resting_on_a_record_filled_in_afterwards_is_marked(tmp_path):
+    root = tmp_path / "results"
+    for seed in (0, 1):
+        path = fixture_run(root, "hgs", "vrbfn", seed, [500.0 + seed])
+    ev = json.loads((path / "eval.json").read_text())
+    ev["record"] = {"filled_in_afterwards": ["wall_s"]}  # seed 1's, as backfill_records writes
+    (path / "eval.json").write_text(json.dumps(ev))
+    fixture_run(root, "dtc", "vrbfn", 0, [10.0])
+    t = tables.table1(tables.find_runs([root]), steps=None)
+    assert t.text["vrbfn"]["hgs"].endswith(tables.BACKFILLED)
+    assert t.cells["vrbfn"]["hgs"]["backfilled"] == 1
+    assert not t.text["vrbfn"]["dtc"].endswith(tables.BACKFILLED)
+    assert any(n.startswith(f"{tables.BACKFILLED}: 1 of the runs") for n in t.notes)
+
+
+def test_every_row_has_its_own_look_and_variants_a_panel_of_their_own():
+    rows = [*tables.METHODS, "vrbfn_learned", "vrbfn-prune0.01", "vrbfn-regenerate0.01"]
+    rows += ["vrbfn-trainable_ppo", "cnn-frozen_ppo", "vrbfn-new", "cnn_rdm-new"]
+    taken = {}
+    looks = [tuple(figures.style(r, taken).values()) for r in rows]
+    assert len(set(looks)) == len(looks)  # no two rows drawn alike, named or not
+    assert figures.style("vrbfn-new", taken) == figures.style("vrbfn-new", taken)
+    (paper, a), (ours, b) = figures.panels(rows)
+    assert "vrbfn" in a and "cnn-frozen_ppo" in a and "vrbfn-new" not in a
+    assert b[0] == "vrbfn" and set(b[1:]) == {r for r in rows if figures.variant_of_vrbfn(r)}
+    assert figures.panels(["cnn", "vrbfn"]) == [("the paper's methods", ["cnn", "vrbfn"])]

@@ -3,7 +3,8 @@ curves of ``study_noise``, drawn from the same ``Run``s as the tables (``experim
 
 Training curves: per task, one line per method: the mean over seeds of the training episodes'
 native return (``metrics.csv``, smoothed over 5 rows) in bold, the spread of the seeds (min to
-max) shaded.
+max) shaded. Where a task has VRBFN variants, they are drawn in a panel of their own against
+the fixed VRBFN (:func:`panels`), so that no panel carries more than about six curves.
 """
 
 from __future__ import annotations
@@ -15,15 +16,55 @@ import numpy as np
 
 from experiments.reports import stats, tables
 
-# One colour per method in every figure (matplotlib's tab10, in the paper's order); a labelled
-# variant takes its method's colour, dashed.
-COLORS = dict(zip(tables.METHODS, ("C1", "C0", "C2", "C3", "C4", "C5", "C7"), strict=True))
-COLORS["vrbfn_learned"] = "C6"
+# Every method and every variant its own colour and line style, the same in every figure: the
+# paper's methods solid, in matplotlib's tab10 (in the paper's order); ours beyond the paper, and
+# each labelled variant, a colour of its own with a dashed, dash-dotted or dotted line.
+STYLES = {
+    **{
+        m: (c, "-")
+        for m, c in zip(tables.METHODS, ("C1", "C0", "C2", "C3", "C4", "C5", "C7"), strict=True)
+    },
+    "vrbfn_learned": ("C6", "-"),
+    "vrbfn-prune0.01": ("C8", "--"),
+    "vrbfn-regenerate0.01": ("C9", "-."),
+    "vrbfn-trainable_ppo": ("k", ":"),
+    "cnn-frozen_ppo": ("C1", ":"),
+}
+# A variant not named above: the first pair here that no named row and no earlier variant holds.
+SPARE = tuple((c, ls) for ls in ("--", "-.", ":") for c in ("C0", "C2", "C3", "C4", "C5", "C6"))
+COLORS = {m: c for m, (c, _) in STYLES.items()}
 
 
-def style(row: str) -> dict:
+def style(row: str, taken: dict | None = None) -> dict:
+    """``row``'s colour and line style: ``STYLES``', else a spare pair (``taken`` remembers
+    which variant got which, so that one figure never draws two rows alike)."""
+    if row not in STYLES:
+        taken = {} if taken is None else taken
+        if row not in taken:
+            used = {*STYLES.values(), *taken.values()}
+            taken[row] = next(p for p in SPARE if p not in used)
+        color, ls = taken[row]
+    else:
+        color, ls = STYLES[row]
+    return {"color": color, "ls": ls}
+
+
+def variant_of_vrbfn(row: str) -> bool:
+    """Ours beyond the paper, drawn against the fixed VRBFN: its labelled variants, and the
+    learned fields with theirs."""
     method, _, label = row.partition("-")
-    return {"color": COLORS[method], "ls": "--" if label else "-"}
+    return method == "vrbfn_learned" or (method == "vrbfn" and bool(label))
+
+
+def panels(rows) -> list[tuple[str, list[str]]]:
+    """The rows of a figure split for reading: the paper's methods (with a variant of one of
+    them beside it), then, where there are any, the VRBFN variants beside the fixed VRBFN."""
+    rows = list(rows)
+    paper = [r for r in rows if not variant_of_vrbfn(r)]
+    ours = [r for r in rows if variant_of_vrbfn(r)]
+    if not ours:
+        return [("the paper's methods", paper)]
+    return [("the paper's methods", paper), ("VRBFN variants", ["vrbfn", *ours])]
 
 
 def _curve(run: tables.Run) -> tuple[np.ndarray, np.ndarray] | None:
@@ -58,31 +99,53 @@ def _plt():
     return plt
 
 
+def _mean_curve(runs: list[tables.Run], env: str, row: str):
+    """``(x, seeds' curves [S, n])`` of ``row`` on ``env``, or None if no run has a curve."""
+    curves = [c for r in runs if (r.env, r.row) == (env, row) and (c := _curve(r))]
+    if not curves:
+        return None
+    # Seeds logged at other rollout sizes: each on one grid over the steps that all of them span.
+    lo, hi = max(c[0][0] for c in curves), min(c[0][-1] for c in curves)
+    n = max(len(c[0]) for c in curves)
+    grid = np.linspace(lo, hi, n)
+    return grid, np.stack([np.interp(grid, x, y) for x, y in curves])
+
+
 def training_curves(runs: list[tables.Run], envs, path: Path, title: str) -> Path | None:
-    """One panel per env; ``None`` if no run has a curve."""
+    """One column per env; a second row of panels for the VRBFN variants where a task has
+    any (:func:`panels`); ``None`` if no run has a curve."""
     plt = _plt()
-    fig, axes = plt.subplots(1, len(envs), figsize=(4.3 * len(envs), 3.3), squeeze=False)
-    drawn = False
-    for ax, env in zip(axes[0], envs, strict=True):
-        for m in tables.rows_of(runs, (env,)):
-            curves = [c for r in runs if (r.env, r.row) == (env, m) and (c := _curve(r))]
-            if not curves:
+    split = {env: panels(tables.rows_of(runs, (env,))) for env in envs}
+    n_rows = max(len(p) for p in split.values())
+    fig, axes = plt.subplots(
+        n_rows, len(envs), figsize=(4.6 * len(envs), 3.5 * n_rows), squeeze=False
+    )
+    drawn, taken = False, {}
+    for col, env in enumerate(envs):
+        for row in range(n_rows):
+            ax = axes[row][col]
+            if row >= len(split[env]):
+                ax.axis("off")
                 continue
-            n = min(len(c[0]) for c in curves)
-            x = curves[0][0][:n]
-            ys = np.stack([c[1][:n] for c in curves])
-            label = f"{tables.row_label(m)} ({len(curves)})"
-            ax.plot(x, ys.mean(0), lw=2, label=label, **style(m))
-            if len(curves) > 1:
-                ax.fill_between(x, ys.min(0), ys.max(0), color=style(m)["color"], alpha=0.2)
-            drawn = True
-        ax.set_title(env)
-        ax.set_xlabel("env steps")
-        ax.set_ylabel("training native return")
-        ax.grid(alpha=0.3)
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=7)
-    fig.suptitle(title)
+            name, rows = split[env][row]
+            for m in rows:
+                got = _mean_curve(runs, env, m)
+                if got is None:
+                    continue
+                x, ys = got
+                look = style(m, taken)
+                label = f"{tables.row_label(m)} ({len(ys)})"
+                ax.plot(x, ys.mean(0), lw=2, label=label, **look)
+                if len(ys) > 1:
+                    ax.fill_between(x, ys.min(0), ys.max(0), color=look["color"], alpha=0.15)
+                drawn = True
+            ax.set_title(f"{env}: {name}", fontsize=10)
+            ax.set_xlabel("env steps")
+            ax.set_ylabel("training native return")
+            ax.grid(alpha=0.3)
+            if ax.get_legend_handles_labels()[0]:
+                ax.legend(fontsize=7)
+    fig.suptitle(f"{title}: mean over seeds (their number in brackets), min to max shaded")
     fig.tight_layout()
     if drawn:
         fig.savefig(path, dpi=110)
@@ -98,6 +161,7 @@ def noise_curves(runs: list[tables.Run], path: Path) -> Path | None:
         return None
     plt = _plt()
     fig, axes = plt.subplots(len(envs), 2, figsize=(8.6, 3.1 * len(envs)), squeeze=False)
+    taken = {}
     for row, env in zip(axes, envs, strict=True):
         for ax, kind in zip(row, ("gaussian", "salt_pepper"), strict=True):
             for m in tables.rows_of([r for r, _ in studied], (env,)):
@@ -109,9 +173,8 @@ def noise_curves(runs: list[tables.Run], path: Path) -> Path | None:
                     np.mean([s["curves"][kind][i]["eval"]["native_return"]["mean"] for s in recs])
                     for i in range(len(levels))
                 ]
-                ax.plot(
-                    levels, means, "o", label=f"{tables.row_label(m)} ({len(recs)})", **style(m)
-                )
+                label = f"{tables.row_label(m)} ({len(recs)})"
+                ax.plot(levels, means, marker="o", label=label, **style(m, taken))
             ax.set_title(f"{env}: {kind.replace('_', '-')}")
             ax.set_xlabel("sigma" if kind == "gaussian" else "share of pixels")
             ax.set_ylabel("test native return")
@@ -120,26 +183,35 @@ def noise_curves(runs: list[tables.Run], path: Path) -> Path | None:
     return _save(fig, path)
 
 
-def performance_profile(runs: list[tables.Run], path: Path, policy: str) -> Path | None:
-    """rliable's performance profile of Table 1's normalised scores: for each tau, the share
-    of (seed, task) runs scoring above it, with its 95 % bootstrap band."""
-    scores, _ = tables.normalised_scores(runs, policy, None)  # runs at the budget already
+def performance_profile(
+    runs: list[tables.Run], path: Path, policy: str, envs=tables.ENVS_T1, name: str = "Table 1"
+) -> Path | None:
+    """rliable's performance profile of a table's normalised scores (``tables.floors``: 0, the
+    paper's VRBFN: 1): for each tau, the share of (seed, task) runs scoring above it, with its
+    95 % bootstrap band. None while no method has 2 seeds on every task."""
+    scores, _ = tables.normalised_scores(runs, policy, None, envs)  # runs at the budget already
     if not scores:
         return None
     plt = _plt()
     taus = np.linspace(-0.5, 2.0, 101)
     profiles, bands = stats.performance_profile(scores, taus)
-    fig, ax = plt.subplots(figsize=(6, 3.8))
-    for m in scores:
-        n = scores[m].shape[0]
-        ax.plot(taus, profiles[m], lw=2, label=f"{tables.row_label(m)} ({n} seeds)", **style(m))
-        ax.fill_between(taus, bands[m][0], bands[m][1], color=style(m)["color"], alpha=0.2)
-    ax.axvline(1.0, color="0.5", ls=":", lw=1)
-    ax.set_xlabel("normalised score tau (0: paper's random, 1: paper's VRBFN)")
-    ax.set_ylabel("share of runs with score > tau")
-    ax.set_title(f"Table 1 tasks (dtc, hgs, mwh), {policy} test episodes")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
+    split = panels(tables.rows_of(runs, envs))
+    split = [(panel, [m for m in rows if m in scores]) for panel, rows in split]
+    fig, axes = plt.subplots(1, len(split), figsize=(6.2 * len(split), 4.0), squeeze=False)
+    taken = {}
+    for ax, (title, rows) in zip(axes[0], split, strict=True):
+        for m in rows:
+            n = scores[m].shape[0]
+            look = style(m, taken)
+            ax.plot(taus, profiles[m], lw=2, label=f"{tables.row_label(m)} ({n} seeds)", **look)
+            ax.fill_between(taus, bands[m][0], bands[m][1], color=look["color"], alpha=0.15)
+        ax.axvline(1.0, color="0.5", ls=":", lw=1)
+        zero = "paper's random" if envs == tables.ENVS_T1 else "our random action"
+        ax.set_xlabel(f"normalised score tau (0: {zero}, 1: paper's VRBFN)")
+        ax.set_ylabel("share of runs with score > tau")
+        ax.set_title(f"{title}: {name} tasks, {policy} test episodes", fontsize=10)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
     return _save(fig, path)
 
 
@@ -239,6 +311,9 @@ def build(runs: list[tables.Run], out: Path, policy: str = "greedy") -> list[Pat
     suffix = "" if policy == "greedy" else f"_{policy}"
     made = [
         performance_profile(runs, out / f"profile_table1{suffix}.png", policy),
+        performance_profile(
+            runs, out / f"profile_table2{suffix}.png", policy, tables.ENVS_T2, "Table 2"
+        ),
         training_curves(runs, tables.ENVS_T1, out / "figure9_vizdoom.png", "ViZDoom (Figure 9)"),
         training_curves(
             runs, tables.ENVS_T2, out / "figure10_pybullet.png", "PyBullet (Figure 10)"

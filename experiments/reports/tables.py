@@ -105,6 +105,7 @@ class Run:
     evals: dict  # policy ("greedy", "sample") -> that eval.json
     label: str = ""  # a run variant (``--label``): its own row, "method (label)"
     machine: str = ""  # the machine type its config.json records (``vrbfn_jax.record``)
+    backfilled: bool = False  # its record was filled in afterwards (``filled_in_afterwards``)
 
     @property
     def row(self) -> str:
@@ -134,6 +135,11 @@ def find_runs(roots: Iterable[Path | str]) -> list[Run]:
                 if f.exists() and (ev := json.loads(f.read_text())).get("episodes"):
                     evals[policy] = ev
             key = (cfg["env"], row, cfg["seed"])
+            records = [
+                saved.get("record") or {},
+                *(ev.get("record") or {} for ev in evals.values()),
+            ]
+            backfilled = any(rec.get("filled_in_afterwards") for rec in records)
             if evals and key not in out:
                 out[key] = Run(
                     cfg["env"],
@@ -144,6 +150,7 @@ def find_runs(roots: Iterable[Path | str]) -> list[Run]:
                     evals,
                     label,
                     machine_type(machine),
+                    backfilled,
                 )
     return sorted(out.values(), key=lambda r: (r.env, r.row, r.seed))
 
@@ -184,6 +191,7 @@ def cell(runs: list[Run], statistic: str, policy: str) -> dict | None:
     out["seed_ids"] = [r.seed for r, _ in chosen]
     out["seed_ci"] = stats.seed_interval(out["seed_means"])
     out["machines"] = sorted({r.machine for r, _ in chosen})
+    out["backfilled"] = sum(r.backfilled for r, _ in chosen)
     if all("success_rate" in ev for _, ev in chosen):
         n = sum(ev["episodes"] for _, ev in chosen)
         out["success_rate"] = sum(ev["success_rate"] * ev["episodes"] for _, ev in chosen) / n
@@ -263,7 +271,23 @@ def _fmt_cell(c: dict | None) -> str:
         text += f"; seeds' mean {_num(ci['mean'])} [{_num(ci['low'])}, {_num(ci['high'])}]"
     if c.get("machines"):
         text += " on " + ", ".join(machine_id(k) for k in c["machines"])
-    return text
+    return text + (f" {BACKFILLED}" if c.get("backfilled") else "")
+
+
+BACKFILLED = "†"
+
+
+def backfill_note(cells: dict) -> str | None:
+    """The note under a table whose cells hold runs with a record filled in afterwards."""
+    marked = [c for row in cells.values() for c in row.values() if c and c.get("backfilled")]
+    if not marked:
+        return None
+    n = sum(c["backfilled"] for c in marked)
+    return (
+        f"{BACKFILLED}: {n} of the runs in the cells so marked carry a record filled in "
+        "afterwards (`filled_in_afterwards`: command, commit, date and machine recovered from "
+        "what the run held, no wall time or dirty flag; `results/README.md`)."
+    )
 
 
 def _fmt_paper(p: tuple | None) -> str:
@@ -335,6 +359,8 @@ def _notes(policy: str, steps: int | None, cells: dict | None = None) -> tuple[s
         if any(machine_id(k) == "?" for k in kinds):
             legend += ("; " if legend else "") + "?: a run that recorded no machine"
         notes.append(f"Machine types (CPU model and the flags XLA compiles for): {legend}.")
+    if note := backfill_note(cells or {}):
+        notes.append(note)
     return tuple(notes)
 
 
@@ -363,31 +389,83 @@ def table1(runs: list[Run], policy: str = "greedy", steps: int | None = 1_000_00
 def table2(runs: list[Run], policy: str = "greedy", steps: int | None = 1_000_000) -> Table:
     """The paper's Table 2: PyBullet tasks; loc's native return, reach's outcome (+1/-1)."""
     title = "Table 2: PyBullet tasks: loc native return, reach outcome (+1 success, -1 failure)"
-    return _results_table("table2", title, ENVS_T2, runs, policy, steps)
+    t = _results_table("table2", title, ENVS_T2, runs, policy, steps)
+    return dataclasses.replace(t, notes=(*t.notes, reach_reading()))
+
+
+def reach_reading() -> str:
+    """Which spread the paper's reach column gives: over pooled episodes, a +-1 outcome of mean
+    m has a std of sqrt(1 - m^2), which its cells do not match."""
+    said, below = [], True
+    for m, (mean, std) in ((m, PAPER["reach"][m]) for m in METHODS if m in PAPER["reach"]):
+        if std is None:
+            continue
+        pooled = math.sqrt(1 - mean**2)
+        below &= std < pooled
+        said.append(f"{LABELS[m]} {_num(mean)} +- {_num(std)} (episodes: {_num(pooled)})")
+    verdict = (
+        "each of its +- is below its pooled-episode std, as a spread over seeds' means would be"
+        if below
+        else "its +- is not always below the pooled-episode std"
+    )
+    return (
+        "reach, read as the paper reads it: over pooled episodes a +-1 outcome of mean m has a std "
+        "of sqrt(1 - m^2); the paper's cells against it: "
+        + "; ".join(said)
+        + f". So {verdict} (each cell here gives both: the pooled episodes' std and the std of "
+        "the seeds' means)."
+    )
 
 
 # -- across the three ViZDoom tasks, on normalised scores (rliable) ---------------------------
 
 
+def _every(envs) -> str:
+    return {2: "both", 3: "all three"}.get(len(envs), f"all {len(envs)}")
+
+
+def floors(runs: list[Run], envs, policy: str, steps: int | None) -> dict[str, float] | None:
+    """The 0 of each task's normalised score: the paper's random agent on the ViZDoom tasks;
+    on the PyBullet tasks, where the paper has none, our random-action cell's seeds' mean
+    (None while a task has no such cell)."""
+    if all(PAPER.get(e, {}).get("random") for e in envs):
+        return {e: PAPER[e]["random"][0] for e in envs}
+    out = {}
+    for e in envs:
+        c = cell(
+            _budget([r for r in runs if (r.env, r.row) == (e, "random")], steps),
+            STATISTIC[e],
+            policy,
+        )
+        if c is None:
+            return None
+        out[e] = (c.get("seed_ci") or {"mean": c["mean"]})["mean"]
+    return out
+
+
 def normalised_scores(
-    runs: list[Run], policy: str, steps: int | None
+    runs: list[Run], policy: str, steps: int | None, envs=ENVS_T1
 ) -> tuple[dict[str, np.ndarray], dict[str, str]]:
-    """Per row, the normalised per-seed scores ``[seeds, 3]`` of dtc, hgs and mwh, on the seeds
-    that it has on all three (at least 2); and for the other rows, why they are left out."""
+    """Per row, the normalised per-seed scores ``[seeds, tasks]`` of ``envs``, on the seeds that
+    it has on all of them (at least 2): 0 is each task's :func:`floors`, 1 the paper's VRBFN.
+    For the other rows, why they are left out."""
     scores, missing = {}, {}
-    for row in rows_of(runs, ENVS_T1):
+    zero = floors(runs, envs, policy, steps)
+    if zero is None:
+        return {}, {"random": "a task has no random-action cell to normalise by"}
+    for row in rows_of(runs, envs):
         by_env = {}
-        for e in ENVS_T1:
+        for e in envs:
             here = _budget([r for r in runs if (r.env, r.row) == (e, row)], steps)
             by_env[e] = {r.seed: ev[STATISTIC[e]]["mean"] for r in here if (ev := _pick(r, policy))}
         common = sorted(set.intersection(*(set(v) for v in by_env.values())))
         if len(common) < 2:
             have = ", ".join(f"{e} {len(v)}" for e, v in by_env.items())
-            missing[row] = f"seeds per task: {have}; needs 2 or more on all three"
+            missing[row] = f"seeds per task: {have}; needs 2 or more on {_every(envs)}"
             continue
-        rand, ref = (lambda e: PAPER[e]["random"][0]), (lambda e: PAPER[e]["vrbfn"][0])
+        ref = lambda e: PAPER[e]["vrbfn"][0]  # noqa: E731
         scores[row] = np.array(
-            [[stats.normalise(by_env[e][s], rand(e), ref(e)) for e in ENVS_T1] for s in common]
+            [[stats.normalise(by_env[e][s], zero[e], ref(e)) for e in envs] for s in common]
         )
     return scores, missing
 
@@ -400,10 +478,32 @@ def table1_across(runs: list[Run], policy: str = "greedy", steps: int | None = 1
     """Table 1 across its three tasks, as rliable reads few seeds: IQM and mean of normalised
     scores with stratified bootstrap intervals, and the probability that VRBFN improves on
     each method."""
-    scores, missing = normalised_scores(runs, policy, steps)
+    zero = (
+        "(score - paper's random) / (paper's VRBFN - paper's random), so 0 is the paper's "
+        "random agent and 1 the paper's VRBFN"
+    )
+    return _across("table1_across", "Table 1", ENVS_T1, zero, runs, policy, steps)
+
+
+def table2_across(runs: list[Run], policy: str = "greedy", steps: int | None = 1_000_000) -> Table:
+    """Table 2 across loc and reach, as :func:`table1_across`, normalised between our
+    random-action cell (the paper reports none) and the paper's VRBFN."""
+    zero = (
+        "(score - our random action's) / (paper's VRBFN - our random action's), so 0 is our "
+        "random-action cell's seeds' mean (the paper has none) and 1 the paper's VRBFN"
+    )
+    return _across("table2_across", "Table 2", ENVS_T2, zero, runs, policy, steps)
+
+
+def _across(name, table, envs, zero, runs, policy, steps) -> Table:
+    scores, missing = normalised_scores(runs, policy, steps, envs)
     est = stats.across_tasks(scores, "vrbfn") if "vrbfn" in scores else {}
     columns = ("IQM", "mean", "P(VRBFN > it)", "seeds")
-    rows = tuple(r for r in rows_of(runs, ENVS_T1) if r in est)
+    rows = tuple(r for r in rows_of(runs, envs) if r in est)
+    at = _budget(runs, steps)
+    back = {r: sum(x.backfilled for x in at if x.row == r and x.env in envs) for r in rows}
+    for r in rows:
+        est[r]["backfilled"] = back[r]
     text = {
         r: {
             "IQM": _fmt_ci(est[r]["iqm"]),
@@ -411,28 +511,32 @@ def table1_across(runs: list[Run], policy: str = "greedy", steps: int | None = 1
             "P(VRBFN > it)": _fmt_ci(est[r]["p_reference_better"])
             if "p_reference_better" in est[r]
             else "-",
-            "seeds": f"{est[r]['seeds']} on each task",
+            "seeds": _mark(f"{est[r]['seeds']} on each task", back[r]),
         }
         for r in rows
     }
     notes = [
-        "Normalised score per seed and task: (score - paper's random) / (paper's VRBFN - "
-        "paper's random), so 0 is the paper's random agent and 1 the paper's VRBFN; "
+        f"Normalised score per seed and task: {zero}; "
         f"{policy} test episodes. IQM: the interquartile mean over every (seed, task); "
         "P(VRBFN > it): the probability that a VRBFN run beats a run of that method on a task "
         "(Mann-Whitney), averaged over tasks. 95 % stratified bootstrap intervals (rliable, "
         f"{stats.REPS:,} resamples, each method's bootstrap seeded from {stats.BOOTSTRAP_SEED} and "
-        "its name); each method on the seeds it has on all three tasks."
+        f"its name); each method on the seeds it has on {_every(envs)} tasks."
     ]
+    if any(back.values()):
+        notes.append(
+            f"{BACKFILLED}: a row that pools runs whose record was filled in afterwards "
+            "(`filled_in_afterwards`: no wall time or dirty flag; `results/README.md`)."
+        )
     if missing:
         notes.append(
-            "Not yet on all three tasks: "
+            f"Not yet on {_every(envs)} tasks: "
             + "; ".join(f"{row_label(r)} ({why})" for r, why in missing.items())
             + "."
         )
     return Table(
-        "table1_across",
-        "Table 1 across its tasks: normalised scores, intervals for few seeds",
+        name,
+        f"{table} across its tasks: normalised scores, intervals for few seeds",
         rows,
         tuple(row_label(r) for r in rows),
         columns,
@@ -502,6 +606,24 @@ def study_of(run: Run, name: str) -> dict | None:
     return json.loads(f.read_text()) if f.exists() else None
 
 
+def rests_on_backfill(run: Run, study: dict | None = None) -> bool:
+    """Whether a figure from ``run`` (and its ``study``) rests on a record filled in afterwards."""
+    return run.backfilled or bool((study or {}).get("record", {}).get("filled_in_afterwards"))
+
+
+def _mark(text: str, n: int) -> str:
+    return f"{text} {BACKFILLED}" if n else text
+
+
+def _study_note(marked: int) -> tuple[str, ...]:
+    if not marked:
+        return ()
+    return (
+        f"{BACKFILLED}: a cell resting on {marked} run or study record(s) filled in afterwards "
+        "(`filled_in_afterwards`: no wall time or dirty flag; `results/README.md`).",
+    )
+
+
 def _pool_evals(evals: list[dict], statistic: str) -> dict | None:
     if not evals:
         return None
@@ -512,25 +634,32 @@ def table3(runs: list[Run], policy: str = "greedy", steps: int | None = 1_000_00
     """The paper's Table 3: frames rendered at 320 x 240, and the distances on paired states."""
     studied = [r for r in _budget(runs, steps) if study_of(r, "resize")]
     rows = rows_of(studied, ENVS_T1, STUDY_METHODS)
-    cells, text = {}, {}
+    cells, text, marked = {}, {}, 0
     for m in rows:
         cells[m], text[m] = {}, {}
         for e in ENVS_T1:
-            recs = [s for r in studied if (r.env, r.row) == (e, m) and (s := study_of(r, "resize"))]
+            pairs = [
+                (r, s) for r in studied if (r.env, r.row) == (e, m) and (s := study_of(r, "resize"))
+            ]
+            recs = [s for _, s in pairs]
+            back = sum(rests_on_backfill(r, s) for r, s in pairs)
+            marked += back
             c = _pool_evals([s["evals"]["320x240"] for s in recs], "native_return")
             if c is not None:
                 c["image_mse"] = sum(s["image_mse"] for s in recs) / len(recs)
                 c["feature_mse"] = sum(s["feature_mse"] for s in recs) / len(recs)
                 at = _pool_evals([s["evals"]["160x120"] for s in recs], "native_return")
                 c["trained_resolution_mean"] = at["mean"]
+                c["backfilled"] = back
             cells[m][e] = c
             text[m][e] = (
                 "no study"
                 if c is None
-                else (
+                else _mark(
                     f"{_num(c['mean'])} +- {_num(c['std'])} {_seeds(c)}; at 160x120 "
                     f"{_num(c['trained_resolution_mean'])}; MSE image {c['image_mse']:.3g}, "
-                    f"features {c['feature_mse']:.3g}"
+                    f"features {c['feature_mse']:.3g}",
+                    back,
                 )
             )
     paper = {m: dict(PAPER_T3.get(m, {})) for m in rows}
@@ -539,6 +668,7 @@ def table3(runs: list[Run], policy: str = "greedy", steps: int | None = 1_000_00
         "states rendered both ways. Paper, dtc: image MSE 0.01; feature MSE "
         + ", ".join(f"{LABELS[m]} {v}" for m, v in PAPER_FEATURE_MSE_DTC.items())
         + ".",
+        *_study_note(marked),
     )
     return Table(
         "table3",
@@ -556,20 +686,23 @@ def table3(runs: list[Run], policy: str = "greedy", steps: int | None = 1_000_00
 def table4(runs: list[Run], policy: str = "greedy", steps: int | None = 1_000_000) -> Table:
     """The paper's Table 4: vrbfn and resnet on larger frames."""
     rows = tuple(f"{size} {m}" for size in (128, 256) for m in ("vrbfn", "resnet"))
-    cells, text = {}, {}
+    cells, text, marked = {}, {}, 0
     for row in rows:
         size, m = row.split()
         cells[row], text[row] = {}, {}
         for e in ENVS_T1:
-            evals = [
-                p["eval"]
+            pairs = [
+                (r, s, p)
                 for r in _budget(runs, steps)
                 if (r.env, r.row) == (e, m) and (s := study_of(r, "sizes"))
                 for p in s["sizes"]
                 if p["size"] == int(size)
             ]
-            cells[row][e] = _pool_evals(evals, "native_return")
-            text[row][e] = "no study" if not evals else _fmt_cell(cells[row][e])
+            cells[row][e] = _pool_evals([p["eval"] for *_, p in pairs], "native_return")
+            if cells[row][e] is not None:
+                cells[row][e]["backfilled"] = sum(rests_on_backfill(r, s) for r, s, _ in pairs)
+                marked += cells[row][e]["backfilled"]
+            text[row][e] = "no study" if not pairs else _fmt_cell(cells[row][e])
     return Table(
         "table4",
         "Table 4: larger frames without retraining (vrbfn: masks recomputed; resnet: pooling)",
@@ -579,19 +712,20 @@ def table4(runs: list[Run], policy: str = "greedy", steps: int | None = 1_000_00
         cells,
         text,
         PAPER_T4,
-        ("Ours: `study_sizes`, the run's eval policy, pooled over seeds.",),
+        ("Ours: `study_sizes`, the run's eval policy, pooled over seeds.", *_study_note(marked)),
     )
 
 
 def table5(runs: list[Run], policy: str = "greedy", steps: int | None = 1_000_000) -> Table:
     """The paper's Table 5: vrbfn's inactive inputs per tau, and the reward without them."""
-    rows, cells, text = [], {}, {}
+    rows, cells, text, marked = [], {}, {}, 0
     for e in (*ENVS_T1, *ENVS_T2):
         recs = [
             (r, s)
             for r in _budget(runs, steps)
             if (r.env, r.row) == (e, "vrbfn") and (s := study_of(r, "sparsity"))
         ]
+        back = sum(rests_on_backfill(r, s) for r, s in recs)
         share, reward = f"{e} %", f"{e} reward"
         rows += [share, reward]
         cells[share], cells[reward], text[share], text[reward] = {}, {}, {}, {}
@@ -620,6 +754,9 @@ def table5(runs: list[Run], policy: str = "greedy", steps: int | None = 1_000_00
                     "" if std is None else f" +- {100 * std:.1f}%"
                 )
                 c = _pool_evals([s["pruned"][i]["eval"] for _, s in recs], STATISTIC[e])
+            if c is not None:
+                c["backfilled"] = back
+                marked += back
             cells[reward][col] = c
             text[reward][col] = _fmt_cell(c)
     return Table(
@@ -637,6 +774,7 @@ def table5(runs: list[Run], policy: str = "greedy", steps: int | None = 1_000_00
             "to 4 on the first seed's frames, the reward without them pooled over the seeds "
             "studied "
             "(reach: the outcome, +1/-1).",
+            *_study_note(marked),
         ),
     )
 
@@ -645,6 +783,7 @@ BUILDERS = {
     "table1": table1,
     "table1_across": table1_across,
     "table2": table2,
+    "table2_across": table2_across,
     "table3": table3,
     "table4": table4,
     "table5": table5,
