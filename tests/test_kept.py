@@ -58,7 +58,7 @@ def test_kept_agent_alone_repeats_both_evaluations(tmp_path, env, method):
     run = E.load_trained(sampled)
     assert run.state.params.critic == {} and run.state.opt_state == ()
     got = E.run_eval(run.plan, run.agent.acting, run.state, run.fixed, run.key)
-    assert E.same_episodes(got, want) == []
+    assert E.episode_differences(got, want) == []
     assert E.verify_kept(cfg, quiet) == []  # and eval.json, written by the training
     record = json.loads(safe_open(str(f), framework="numpy").metadata()["record"])
     assert record["python"].startswith("python -m") and {"commit", "machine"} <= set(record)

@@ -11,6 +11,7 @@ just trained.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from pathlib import Path
 from typing import NamedTuple
@@ -250,7 +251,7 @@ def keep_from_checkpoint(cfg: C.TrainConfig, log=print) -> Path:
     return out
 
 
-def same_episodes(a: dict, b: dict) -> list[str]:
+def episode_differences(a: dict, b: dict) -> list[str]:
     """The fields where two evaluations' summaries differ, but for their wall time."""
     return sorted(k for k in {*a, *b} - {"wall_s"} if a.get(k) != b.get(k))
 
@@ -259,8 +260,6 @@ def verify_kept(cfg: C.TrainConfig, log=print) -> list[str]:
     """Runs a run's test episodes again from its kept agent alone, with each policy that it has
     an evaluation of (``eval.json``, ``eval_sample.json``), and returns what differs from those
     (nothing: the kept agent is the trained one, on this machine type)."""
-    import dataclasses
-
     out = []
     with hold_trained(cfg, log):
         run = load_trained(cfg)
@@ -274,7 +273,7 @@ def verify_kept(cfg: C.TrainConfig, log=print) -> list[str]:
             )
             plan = C.resolve(again)
             ev = run_eval(plan, run.agent.acting, run.state, run.fixed, run.key)
-            diffs = same_episodes(saved, ev)
+            diffs = episode_differences(saved, ev)
             verdict = "differs in " + ", ".join(diffs) if diffs else "the same"
             log(f"{run.path / name}: {verdict}")
             out += [f"{name}: {d}" for d in diffs]

@@ -38,8 +38,7 @@ def _load(name: str) -> dict:
     return json.loads((RESULTS / f"{name}.json").read_text())
 
 
-def _num(x: float) -> str:
-    return tables._num(x)
+_num = tables._num
 
 
 def _ci(c: dict | None, bold: bool = True) -> str:
