@@ -6,6 +6,9 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 VIZ    := $(VENV)/.installed-viz
 PEERS  := $(VENV)/.installed-peers
+# What the targets below need of pyproject.toml's extras (a bare `pip install .` is the core,
+# the extractor and the learner alone).
+EXTRAS := envs,train,tables,sweep,dev
 
 ENV           ?= hgs
 SEED          ?= 0
@@ -28,19 +31,61 @@ CPUS_PER_CELL ?= 2
 # Every result records the command line as typed (vrbfn_jax/record.py reads it from here).
 export VRBFN_COMMAND := $(strip make $(MAKECMDGOALS) $(MAKEOVERRIDES))
 
-.PHONY: install test test-fast exp sweep tables bench bench-peers install-gpu tensorboard lab lint format notebooks lock clean
+.PHONY: install check-wheel native-venv native native-bench check-native test test-fast exp sweep tables bench bench-peers install-gpu tensorboard lab lint format notebooks lock clean
 
 install: $(STAMP)
 
 $(STAMP): pyproject.toml constraints.txt
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -c constraints.txt -e ".[dev,sweep]"
+	$(PY) -m pip install -q -c constraints.txt -e ".[$(EXTRAS)]"
 	@touch $@
+
+# The wheel as a user installs it: built, installed with no extras into a fresh venv, where the
+# README's extractor examples and a jitted gradient run from a folder outside the checkout (CI).
+check-wheel: $(STAMP)
+	@set -e; d=$$(mktemp -d); trap 'rm -rf "$$d"' EXIT; \
+	$(PY) -m pip wheel -q --no-deps -w "$$d" . ; \
+	$(PYTHON) -m venv "$$d/venv"; \
+	"$$d/venv/bin/pip" install -q -c constraints.txt "$$d"/vrbfn_jax-*.whl; \
+	cd "$$d" && venv/bin/python "$(CURDIR)/tests/wheel_check.py" "$(CURDIR)/README.md"
+
+# experiments/jax_native.py's venv: the core wheel of this checkout, gymnax and six, never .venv
+# (gymnax 1.0.1 wants gymnasium < 1.4; constraints.txt's other pins hold). Rebuilt when the
+# package's code changes, so the agent always imports this checkout's extractor.
+NATIVE      := .venv-native
+NATIVE_PINS := gymnax==1.0.1 six==1.17.0 gymnasium==1.3.0
+GAME        ?= breakout
+ENCODER     ?= vrbfn
+NSEEDS      ?= 3
+NATIVE_STEPS ?= 250000
+$(NATIVE)/.installed: pyproject.toml constraints.txt $(wildcard vrbfn_jax/*.py vrbfn_jax/*/*.py)
+	@test -x $(NATIVE)/bin/python || $(PYTHON) -m venv $(NATIVE)
+	@set -e; d=$$(mktemp -d); trap 'rm -rf "$$d"' EXIT; \
+	$(NATIVE)/bin/pip wheel -q --no-deps -w "$$d" . ; \
+	grep -v '^gymnasium==' constraints.txt > "$$d/constraints.txt"; \
+	$(NATIVE)/bin/pip install -q -c "$$d/constraints.txt" "$$d"/vrbfn_jax-*.whl $(NATIVE_PINS); \
+	$(NATIVE)/bin/pip install -q --force-reinstall --no-deps "$$d"/vrbfn_jax-*.whl
+	@touch $@
+
+native-venv: $(NATIVE)/.installed
+
+# PPO on a MinAtar game, the whole loop compiled; NSEEDS seeds from SEED under one vmap.
+native: $(NATIVE)/.installed
+	$(NATIVE)/bin/python experiments/jax_native.py --game $(GAME) --encoder $(ENCODER) \
+	    --seed $(SEED) --seeds $(NSEEDS) --steps $(NATIVE_STEPS) --out $(RUNS)/native
+
+# Env steps/s of the compiled loop per encoder against host stepping (on a GPU too, as is).
+native-bench: $(NATIVE)/.installed
+	$(NATIVE)/bin/python experiments/jax_native.py --bench --game $(GAME) --out results/native
+
+# CI: a few updates of each encoder; a seed repeats bit for bit, and a resumed run matches.
+check-native: $(NATIVE)/.installed
+	$(NATIVE)/bin/python tests/native_check.py
 
 # Our whole command against Stable-Baselines3's PPO (an extra that only this target installs).
 $(PEERS): $(STAMP)
-	$(PY) -m pip install -q -c constraints.txt -e ".[dev,sweep,peers]"
+	$(PY) -m pip install -q -c constraints.txt -e ".[$(EXTRAS),peers]"
 	@touch $@
 
 bench-peers: $(PEERS)
@@ -48,12 +93,12 @@ bench-peers: $(PEERS)
 
 # jax's CUDA plugin, on a machine with an NVIDIA GPU and driver (jax then runs there by itself).
 install-gpu: $(STAMP)
-	$(PY) -m pip install -q -c constraints.txt -e ".[dev,sweep,gpu]"
+	$(PY) -m pip install -q -c constraints.txt -e ".[$(EXTRAS),gpu]"
 	$(PY) -c "import jax; print('jax devices:', jax.devices())"
 
 # The front ends (TensorBoard, JupyterLab): an extra that only these two targets install.
 $(VIZ): $(STAMP)
-	$(PY) -m pip install -q -c constraints.txt -e ".[dev,sweep,viz]"
+	$(PY) -m pip install -q -c constraints.txt -e ".[$(EXTRAS),viz]"
 	@touch $@
 
 tensorboard: $(VIZ)
@@ -113,7 +158,7 @@ notebooks: $(STAMP)
 lock:
 	rm -rf /tmp/vrbfn_lock && $(PYTHON) -m venv /tmp/vrbfn_lock
 	/tmp/vrbfn_lock/bin/pip install -q --upgrade pip
-	/tmp/vrbfn_lock/bin/pip install -q -e ".[dev,sweep,viz,peers]"
+	/tmp/vrbfn_lock/bin/pip install -q -e ".[$(EXTRAS),viz,peers]"
 	/tmp/vrbfn_lock/bin/pip freeze --exclude-editable | grep -v '^-e' \
 	    | sed -E 's|^torch @ .*/torch-([^-]+)-.*|torch==\1|; s|%2B|+|' > constraints.txt
 	rm -rf /tmp/vrbfn_lock

@@ -35,7 +35,10 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 # The packages whose versions change the numbers (or the frames).
-VERSIONED = ("jax", "jaxlib", "flax", "optax", "numpy", "vizdoom", "pybullet", "orbax-checkpoint")
+VERSIONED = (
+    *("jax", "jaxlib", "flax", "optax", "numpy", "vizdoom", "pybullet", "orbax-checkpoint"),
+    "gymnax",  # experiments/jax_native.py's environments
+)
 COMMAND_ENV = "VRBFN_COMMAND"  # set by the Makefile to the make command line as typed
 
 
@@ -108,17 +111,18 @@ def machine() -> dict:
     return info
 
 
-def _git(*args: str) -> str:
+def _git(*args: str, root: Path | None = None) -> str:
     return subprocess.run(
-        ["git", *args], capture_output=True, text=True, check=True, cwd=ROOT
+        ["git", *args], capture_output=True, text=True, check=True, cwd=root or ROOT
     ).stdout.strip()
 
 
-def code_version() -> tuple[str, bool | None]:
-    """``(commit, dirty)`` of the checkout; ``("unknown", None)`` outside a git checkout."""
+def code_version(root: Path | None = None) -> tuple[str, bool | None]:
+    """``(commit, dirty)`` of the checkout at ``root`` (default: the one this package runs
+    from); ``("unknown", None)`` outside a git checkout."""
     try:
-        commit = _git("rev-parse", "HEAD")
-        status = _git("status", "--porcelain", "--", ".", ":!results")
+        commit = _git("rev-parse", "HEAD", root=root)
+        status = _git("status", "--porcelain", "--", ".", ":!results", root=root)
     except (OSError, subprocess.CalledProcessError):
         return "unknown", None
     return commit, bool(status)
@@ -192,11 +196,12 @@ class Stamp:
         }
 
 
-def begin() -> Stamp:
+def begin(root: Path | None = None) -> Stamp:
     """The record of work that starts now: this process's invocation and the code it runs
-    (taken now, not minutes later when the result is written)."""
+    (taken now, not minutes later when the result is written). ``root``: the checkout whose
+    commit it names, for a script that runs from a checkout beside an installed wheel."""
     inv = invocation()
-    commit, dirty = code_version()
+    commit, dirty = code_version(root)
     date = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
     return Stamp(inv.command, inv.python, commit, dirty, date, time.perf_counter(), inv.extra)
 

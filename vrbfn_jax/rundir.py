@@ -23,10 +23,13 @@ from pathlib import Path
 
 import jax
 import numpy as np
-import orbax.checkpoint as ocp
 
 from vrbfn_jax import __version__, extract, ppo, record
 from vrbfn_jax import config as C
+from vrbfn_jax.extras import needed
+
+with needed("train", __name__):
+    import orbax.checkpoint as ocp
 
 CSV_FIELDS = (
     "update",

@@ -8,7 +8,10 @@ from __future__ import annotations
 
 import functools
 
-import gymnasium as gym
+from vrbfn_jax.extras import needed
+
+with needed("envs", __name__):
+    import gymnasium as gym
 
 ENV_IDS = {
     "dtc": "vrbfn_jax/DefendTheCenter-v0",

@@ -25,10 +25,14 @@ Where the paper is silent, the choices are the constants in :data:`SCENE` below,
 
 from __future__ import annotations
 
-import gymnasium as gym
 import numpy as np
-import pybullet as pb
-import pybullet_data
+
+from vrbfn_jax.extras import needed
+
+with needed("envs", __name__):
+    import gymnasium as gym
+    import pybullet as pb
+    import pybullet_data
 
 SCENE = {
     "table_pos": (1.0, 0.0, 0.0),  # table.urdf top: 1.5 x 1.0 m at z = 0.626

@@ -21,12 +21,15 @@ import os
 import signal
 import threading
 
-import gymnasium as gym
 import numpy as np
-import vizdoom as vzd
 
 from vrbfn_jax.envs import reaper
 from vrbfn_jax.envs.image import resize_bilinear
+from vrbfn_jax.extras import needed
+
+with needed("envs", __name__):
+    import gymnasium as gym
+    import vizdoom as vzd
 
 TIME_LIMIT_TICS = 2100
 

@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
+
+from vrbfn_jax.extras import needed
+
+with needed("envs", __name__):
+    import cv2
 
 # The envs step in worker processes, one per core: OpenCV's own thread pool would only contend.
 cv2.setNumThreads(1)
