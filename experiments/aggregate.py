@@ -18,7 +18,7 @@ import json
 import sys
 from pathlib import Path
 
-from experiments.reports import figures, tables
+from experiments.reports import figures, native, tables
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,6 +62,9 @@ def build(cfg: AggregateConfig, argv: list[str]) -> list[Path]:
         js.write_text(json.dumps({**stamp, **table.to_json()}, indent=2, default=str) + "\n")
         written += [md, js]
         parts.append(table.markdown())
+    if cfg.policy == "greedy" and (text := native.markdown()):
+        written.append(out / "native.md")
+        written[-1].write_text(f"# The JAX-native agent on MinAtar\n\n{text}\n{made}\n")
     figs = (
         figures.build(_budget(runs, cfg.steps), out / "figures", cfg.policy) if cfg.figures else []
     )

@@ -521,7 +521,11 @@ def rows_of(cfg: Config, metrics: dict, done: int, k: int) -> list[dict]:
     return rows
 
 
-def train(cfg: Config, log: Callable = print) -> dict:
+def _log(line: str) -> None:
+    print(line, flush=True)  # a line at a time, also into a log file
+
+
+def train(cfg: Config, log: Callable = _log) -> dict:
     """Trains every seed of ``cfg`` to ``cfg.steps`` (resuming a checkpoint), tests each, and
     writes ``result.json`` (with its record), ``metrics.csv`` and ``curve.png``; the last
     ``checkpoint.npz`` stays, the trained agent."""
@@ -584,7 +588,7 @@ def train(cfg: Config, log: Callable = print) -> dict:
 # Speed: the compiled loop against the same agent stepped from the host
 
 
-def bench(cfg: Config, updates: int, log: Callable = print) -> dict:
+def bench(cfg: Config, updates: int, log: Callable = _log) -> dict:
     """Env steps per second of one seed's training, ``updates`` updates after a warm-up: the
     whole update as one jitted call, and the same ``env_step`` and ``learn`` jitted apart and
     called from a Python loop, one env step (of every env) a call."""

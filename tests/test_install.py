@@ -24,8 +24,7 @@ def _fresh(code: str) -> subprocess.CompletedProcess:
 def test_core_modules_import_no_extra():
     heavy = wheel_check.HEAVY
     out = _fresh(
-        f"import sys\nimport {', '.join(CORE)}\n"
-        f"print([m for m in {heavy!r} if m in sys.modules])"
+        f"import sys\nimport {', '.join(CORE)}\nprint([m for m in {heavy!r} if m in sys.modules])"
     )
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]", f"the core imported {out.stdout.strip()}"

@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from experiments.reports import figures, tables
+from experiments.reports import figures, native, tables
 
 ROOT = Path(__file__).resolve().parents[2]
 RESULTS = ROOT / "results"
@@ -285,6 +285,13 @@ def _peers_line(bp: dict) -> str:
         f"(x{bp['ratio_sb3_to_ours_actors']:.2f} with `--actors 2`; `make bench-peers`, "
         "`results/bench_peers.json`, "
         f"{bp['record']['date'][:10]})."
+    )
+
+
+def native_agent() -> str:
+    """The JAX-native agent's returns and speed (``results/native/``), or why there are none."""
+    return native.markdown().strip() or (
+        "No run of `experiments/jax_native.py` is committed yet (`results/native/`)."
     )
 
 
