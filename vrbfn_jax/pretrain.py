@@ -92,9 +92,13 @@ def gather_frames(
     num_envs: int = 8,
     num_workers: int = 0,
     progress: bool = False,
+    on_kept=None,
 ) -> np.ndarray:
     """``n_frames`` frames, uint8[n, H, W, C]: each env repeats a uniform random action for a
-    uniform 1..max_skip steps, then its frame is kept (the paper's random frame skip)."""
+    uniform 1..max_skip steps, then its frame is kept (the paper's random frame skip).
+
+    ``on_kept(vector_env, envs)``, if given, is called after each step with the indices of the
+    envs whose frames were just kept, in order (a diagnostic's look at their state)."""
     rng = np.random.default_rng([seed, DATA_BRANCH, 1])
     out = None
     kept = 0
@@ -118,6 +122,8 @@ def gather_frames(
                 out = np.zeros((n_frames, *obs.shape[1:]), np.uint8)
             out[kept : kept + len(ready)] = obs[ready]
             kept += len(ready)
+            if on_kept is not None and len(ready):
+                on_kept(v, ready)
             if bar is not None:
                 bar.update(len(ready))
             done = left <= 0
