@@ -1,4 +1,5 @@
-"""The one-off tools: the bit-identity check of two trees of runs."""
+"""The one-off tools: the bit-identity check of two trees of runs, the curves' tail, and what
+the arm-visibility count looks at."""
 
 from __future__ import annotations
 
@@ -60,3 +61,26 @@ def test_curves_gives_the_tail_mean_of_the_training_returns(tmp_path, capsys):
     assert curves.main([str(tmp_path / "runs"), "--out", str(out), "--tail", "0"]) == 2
     assert curves.main([str(tmp_path / "none"), "--out", str(out)]) == 2
     assert "no run directory" in capsys.readouterr().err
+
+
+def test_arm_visibility_sees_the_frames_gather_frames_keeps():
+    import numpy as np
+
+    from experiments.tools import arm_visibility
+    from vrbfn_jax import pretrain
+
+    seen: list[tuple[bool, int]] = []
+
+    def look(v, envs):
+        for i in envs:
+            u = v._block.envs[i].unwrapped
+            drawn = not np.array_equal(u._obs, u._layers[u._key][0])  # differs from scenery
+            seen.append((drawn, arm_visibility.arm_pixels(u)))
+
+    plain = pretrain.gather_frames("reach", {}, 48, 10, seed=0, num_envs=8)
+    looked = pretrain.gather_frames("reach", {}, 48, 10, seed=0, num_envs=8, on_kept=look)
+    np.testing.assert_array_equal(plain, looked)  # looking changes no frame
+    assert len(seen) == 48 and all(0 <= px <= 64 * 64 for _, px in seen)
+    # The mask finds the arm exactly where the frame differs from the scenery drawn without it.
+    assert all(drawn == (px > 0) for drawn, px in seen), seen
+    assert {px > 0 for _, px in seen} == {True, False}, seen  # both kinds of frame met
