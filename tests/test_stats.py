@@ -118,3 +118,35 @@ def test_every_row_has_its_own_look_and_variants_a_panel_of_their_own():
     assert "vrbfn" in a and "cnn-frozen_ppo" in a and "vrbfn-new" not in a
     assert b[0] == "vrbfn" and set(b[1:]) == {r for r in rows if figures.variant_of_vrbfn(r)}
     assert figures.panels(["cnn", "vrbfn"]) == [("the paper's methods", ["cnn", "vrbfn"])]
+
+
+def _resize_study(path, clean, moved, image=0.01, feature=0.002):
+    ev = lambda m: {"native_return": {"mean": m, "std": 1.0}, "episodes": 10}  # noqa: E731
+    body = {"evals": {"160x120": ev(clean), "320x240": ev(moved)}}
+    body |= {"image_mse": image, "feature_mse": feature, "record": {}}
+    (path / "study_resize.json").write_text(json.dumps(body))
+
+
+def test_table3_robustness_is_the_margin_kept_over_random_and_the_mse_ratio(tmp_path):
+    root = tmp_path / "results"
+    zero = {e: tables.PAPER[e]["random"][0] for e in tables.ENVS_T1}
+    # hgs keeps half its margin, dtc all of it; on mwh the clean score sits below random: n/a.
+    for env, clean, moved in (("hgs", 700.0, 504.0), ("dtc", 10.0, 10.0), ("mwh", -0.5, 0.3)):
+        path = fixture_run(root, env, "cnn", 0, [clean])
+        _resize_study(path, clean, moved)
+    t = tables.table3_robustness(tables.find_runs([root]), steps=None)
+    kept = t.cells["cnn"]["margin kept at 320x240"]
+    want = sorted([(504.0 - zero["hgs"]) / (700.0 - zero["hgs"]), 1.0])
+    assert sorted(kept["values"]) == pytest.approx(want) and kept["n_a"] == 1
+    assert t.cells["cnn"]["feature MSE / image MSE"]["values"] == pytest.approx([0.2] * 3)
+    assert "(2 studies; 1 n/a)" in t.text["cnn"]["margin kept at 320x240"]
+
+
+def test_half_margin_level_is_the_first_level_below_half_the_clean_margin():
+    curve = lambda *m: [  # noqa: E731
+        {"level": lv, "eval": {"native_return": {"mean": x}}}
+        for lv, x in zip((0.0, 0.02, 0.05, 0.1), m, strict=True)
+    ]
+    assert tables.half_margin_level(curve(10, 8, 5.9, 1), zero=2.0) == 0.05  # 3.9 < 4
+    assert tables.half_margin_level(curve(10, 9, 8, 7), zero=2.0) is None  # holds
+    assert tables.half_margin_level(curve(1, 1, 1, 1), zero=2.0) == "n/a"

@@ -683,6 +683,138 @@ def table3(runs: list[Run], policy: str = "greedy", steps: int | None = 1_000_00
     )
 
 
+def _robustness(c: dict) -> str:
+    n = len(c["values"])
+    if not n and not c["n_a"]:
+        return "no study"
+    ci = stats.seed_interval(c["values"])
+    if ci:
+        head = f"**{_num(ci['mean'])}** [{_num(ci['low'])}, {_num(ci['high'])}]"
+    else:
+        head = _num(c["values"][0]) if n else "n/a"
+    skipped = f"; {c['n_a']} n/a" if c["n_a"] else ""
+    return _mark(f"{head} ({n} {'study' if n == 1 else 'studies'}{skipped})", c["backfilled"])
+
+
+def table3_robustness(
+    runs: list[Run], policy: str = "greedy", steps: int | None = 1_000_000
+) -> Table:
+    """Table 3 summed up per method, over tasks and seeds: the share of its margin over random
+    actions that a method keeps at 320 x 240, and its feature MSE as a ratio to the image MSE."""
+    studied = [r for r in _budget(runs, steps) if study_of(r, "resize")]
+    rows = rows_of(studied, ENVS_T1, STUDY_METHODS)
+    zero = floors(runs, ENVS_T1, policy, steps)
+    cols = ("margin kept at 320x240", "feature MSE / image MSE")
+    cells, text = {}, {}
+    for m in rows:
+        kept = {"values": [], "n_a": 0, "backfilled": 0}
+        ratio = {"values": [], "n_a": 0, "backfilled": 0}
+        for r in studied:
+            if r.row != m or r.env not in ENVS_T1:
+                continue
+            s = study_of(r, "resize")
+            back = int(rests_on_backfill(r, s))
+            clean = s["evals"]["160x120"]["native_return"]["mean"] - zero[r.env]
+            moved = s["evals"]["320x240"]["native_return"]["mean"] - zero[r.env]
+            if clean > 0:
+                kept["values"].append(moved / clean)
+            else:
+                kept["n_a"] += 1
+            ratio["values"].append(s["feature_mse"] / s["image_mse"])
+            kept["backfilled"] += back
+            ratio["backfilled"] += back
+        cells[m] = dict(zip(cols, (kept, ratio), strict=True))
+        text[m] = {
+            cols[0]: _robustness(kept),
+            cols[1]: _robustness(ratio),
+        }
+    notes = (
+        "Each resize study of Table 3 (a task and a seed) gives (score at 320 x 240 - random) / "
+        "(score at 160 x 120 - random), random being the paper's random agent on that task "
+        "(n/a where the clean margin is 0 or less), and the feature MSE over the image MSE on "
+        "the same paired states. The mean over a method's studies, all tasks and seeds pooled, "
+        "with its 95 % bootstrap interval (rliable); 1 keeps the whole margin.",
+        *_study_note(sum(c[cols[0]]["backfilled"] for c in cells.values())),
+    )
+    return Table(
+        "table3_robustness",
+        "Table 3 per method: what survives frames rendered at 320 x 240",
+        rows,
+        tuple(row_label(m) for m in rows),
+        cols,
+        cells,
+        text,
+        {},
+        notes,
+        with_paper=False,
+    )
+
+
+NOISES = ("gaussian", "salt_pepper")
+
+
+def half_margin_level(
+    curve: list[dict], zero: float, statistic: str = "native_return"
+) -> float | None | str:
+    """The first noise level of a ``study_noise`` curve at which the score (``statistic``)
+    keeps less than half its clean margin over random actions (``zero``): a level, None if it
+    never falls so far, "n/a" if the clean score is not above random."""
+    clean = curve[0]["eval"][statistic]["mean"] - zero
+    if clean <= 0:
+        return "n/a"
+    for point in curve[1:]:
+        if point["eval"][statistic]["mean"] - zero < 0.5 * clean:
+            return point["level"]
+    return None
+
+
+def noise_summary(runs: list[Run], policy: str = "greedy", steps: int | None = 1_000_000) -> Table:
+    """Per method and task, from its noise studies: the first Gaussian sigma and the first
+    salt-and-pepper share at which it keeps less than half its clean margin over random."""
+    studied = [r for r in _budget(runs, steps) if study_of(r, "noise")]
+    envs = tuple(e for e in (*ENVS_T1, *ENVS_T2) if any(r.env == e for r in studied))
+    rows = rows_of(studied, envs, STUDY_METHODS)
+    cells, text = {}, {}
+    for m in rows:
+        cells[m], text[m] = {}, {}
+        for e in envs:
+            zero = floors(runs, (e,), policy, steps)
+            here = [(r.seed, study_of(r, "noise")) for r in studied if (r.env, r.row) == (e, m)]
+            if not here or zero is None:
+                cells[m][e], text[m][e] = None, "no study" if not here else "no random cell"
+                continue
+            levels = {
+                k: [half_margin_level(s["curves"][k], zero[e]) for _, s in here] for k in NOISES
+            }
+            cells[m][e] = {"seeds": [seed for seed, _ in here], **levels}
+            shown = lambda v: "holds" if v is None else str(v)  # noqa: E731
+            text[m][e] = (
+                f"sigma {', '.join(shown(v) for v in levels['gaussian'])}; "
+                f"s&p {', '.join(shown(v) for v in levels['salt_pepper'])} "
+                f"(seed{'s' * (len(here) > 1)} {', '.join(str(seed) for seed, _ in here)})"
+            )
+    notes = (
+        "Each noise study (100 test episodes a level, the run's eval policy): the first level "
+        "at which the score (reach: the +-1 outcome) keeps less than half its clean margin "
+        "over random actions (the paper's random agent on the ViZDoom tasks, our random-action "
+        "cell on loc and reach); "
+        "holds: never, up to sigma 0.2 or a share of 0.2; n/a: the clean score is not above "
+        "random.",
+    )
+    return Table(
+        "noise_summary",
+        "Pixel noise: where each method loses half its margin over random actions",
+        rows,
+        tuple(row_label(m) for m in rows),
+        envs,
+        cells,
+        text,
+        {},
+        notes,
+        with_paper=False,
+    )
+
+
 def table4(runs: list[Run], policy: str = "greedy", steps: int | None = 1_000_000) -> Table:
     """The paper's Table 4: vrbfn and resnet on larger frames."""
     rows = tuple(f"{size} {m}" for size in (128, 256) for m in ("vrbfn", "resnet"))
@@ -785,6 +917,8 @@ BUILDERS = {
     "table2": table2,
     "table2_across": table2_across,
     "table3": table3,
+    "table3_robustness": table3_robustness,
+    "noise_summary": noise_summary,
     "table4": table4,
     "table5": table5,
 }
