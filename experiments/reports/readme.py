@@ -149,11 +149,29 @@ def claim2() -> str:
     pairs = sum(len(v) for v in have.values())
     full = len(t["rows"]) * len(t["columns"])
     seeds = max((c["seeds"] for row in t["cells"].values() for c in row.values() if c), default=0)
+    r = _load("table3_robustness")
+    col = r["columns"][0]
+    kept = [
+        f"{_label(r, m)} {_robust(c)}"
+        for m in r["rows"]
+        if (c := r["cells"][m][col])["values"] or c["n_a"]
+    ]
     return (
         "**Claim 2, VRBFN is the extractor most robust to frames rendered at another size "
         f"(Table 3): open.** {pairs} of its {full} (method, task) pairs have a study, at "
-        f"{seeds} seed{'s' * (seeds > 1)} at most ([`results/table3.md`](results/table3.md))."
+        f"{seeds} seed{'s' * (seeds > 1)} at most ([`results/table3.md`](results/table3.md)). "
+        "So far, the share of its margin over random actions that each keeps at 320 x 240, "
+        f"over its studies: {'; '.join(kept)} "
+        "([`results/table3_robustness.md`](results/table3_robustness.md))."
     )
+
+
+def _robust(c: dict) -> str:
+    """A robustness cell in a sentence: the mean over studies, its interval, the count."""
+    n, ci = len(c["values"]), c["ci"]
+    if ci:
+        return f"{_num(ci['mean'])} [{_num(ci['low'])}, {_num(ci['high'])}] ({n} studies)"
+    return f"{_num(c['values'][0])} (1 study)" if n else "n/a"
 
 
 def claim3() -> str:

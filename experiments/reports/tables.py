@@ -687,8 +687,7 @@ def _robustness(c: dict) -> str:
     n = len(c["values"])
     if not n and not c["n_a"]:
         return "no study"
-    ci = stats.seed_interval(c["values"])
-    if ci:
+    if ci := c["ci"]:
         head = f"**{_num(ci['mean'])}** [{_num(ci['low'])}, {_num(ci['high'])}]"
     else:
         head = _num(c["values"][0]) if n else "n/a"
@@ -723,6 +722,8 @@ def table3_robustness(
             ratio["values"].append(s["feature_mse"] / s["image_mse"])
             kept["backfilled"] += back
             ratio["backfilled"] += back
+        for c in (kept, ratio):
+            c["ci"] = stats.seed_interval(c["values"])  # over studies: tasks and seeds pooled
         cells[m] = dict(zip(cols, (kept, ratio), strict=True))
         text[m] = {
             cols[0]: _robustness(kept),
