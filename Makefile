@@ -6,6 +6,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 VIZ    := $(VENV)/.installed-viz
 PEERS  := $(VENV)/.installed-peers
+SF_VENV := .venv-sf
 # What the targets below need of pyproject.toml's extras (a bare `pip install .` is the core,
 # the extractor and the learner alone).
 EXTRAS := envs,train,tables,sweep,dev
@@ -88,8 +89,16 @@ $(PEERS): $(STAMP)
 	$(PY) -m pip install -q -c constraints.txt -e ".[$(EXTRAS),peers]"
 	@touch $@
 
-bench-peers: $(PEERS)
-	$(PY) -m experiments.bench.peers
+# Sample Factory, for bench-peers only: a venv of its own (it needs numpy < 2 and gymnasium < 1).
+$(SF_VENV)/.installed: experiments/bench/sample_factory.txt
+	@test -x $(SF_VENV)/bin/python || $(PYTHON) -m venv $(SF_VENV)
+	$(SF_VENV)/bin/python -m pip install -q -r experiments/bench/sample_factory.txt
+	@touch $@
+
+# Every (task, peer, part) not yet in results/peers/, e.g. PEER_ARGS="--tasks hgs --parts throughput".
+PEER_ARGS ?=
+bench-peers: $(PEERS) $(SF_VENV)/.installed
+	$(PY) -m experiments.bench.peers $(PEER_ARGS)
 
 # jax's CUDA plugin, on a machine with an NVIDIA GPU and driver (jax then runs there by itself).
 install-gpu: $(STAMP)

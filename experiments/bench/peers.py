@@ -1,135 +1,301 @@
-"""``make bench-peers``: our whole training command against Stable-Baselines3's PPO, side by side.
+"""``make bench-peers``: our trainer beside Sample Factory and Stable-Baselines3, on dtc and hgs.
 
-Both train on hgs for the same number of env steps from a fresh process, with no evaluation:
+Five peers, each a whole command from a fresh process:
 
-- ours: ``python -m experiments.train --env hgs --steps N --eval-episodes 0`` (VRBFN-PPO, the
-  defaults of ``make exp``: 8 envs stepped in-process, acting here);
-- ours with actors: the same with ``--actors 2`` (acting in 2 actor processes);
-- ours with actors and tiles: that with ``--vrbfn.tile 8`` too (the tiled masks);
-- SB3: ``PPO("CnnPolicy")`` (PyTorch on the CPU, NatureCNN) on 8 ``SubprocVecEnv`` copies of our
-  own hgs env, so the same 64 x 64 frames (HUD drawn), frame skip and paper reward; CleanRL's
-  Atari settings (128 steps per env, 4 epochs, minibatches of 256, lr 2.5e-4).
+- ``ours_vrbfn``, ``ours_cnn``: ``python -m experiments.train --method vrbfn|cnn`` with the
+  method's defaults (Table 1's settings);
+- ``sb3_cnn_policy``, ``sb3_our_cnn``: SB3's PPO with ``CnnPolicy``, and with the paper's CNN as
+  its features extractor and our ``cnn`` method's PPO settings (``experiments.bench.sb3_peer``),
+  on 8 ``SubprocVecEnv`` copies of our env;
+- ``sample_factory``: Sample Factory 2.1.1's APPO with its own Doom model, in its own venv
+  (``experiments/bench/sf_peer.py``; what differs from our task is in its ``DIFFERENCES``).
 
-Each command's wall time is measured as a whole (imports, compilation, env start-up and
-training), the two alternated ``--rounds`` times so that load from elsewhere falls on both;
-the ratio is SB3's median over ours. Writes ``results/bench_peers.json``. SB3 and torch come
-from the ``peers`` extra, which only ``make bench-peers`` installs (never CI).
+Two parts for each (peer, task), each its own invocation with its own record, written to
+``results/peers/<task>/<peer>-<part>.json`` and skipped once there (``--redo`` runs it again):
 
-    python -m experiments.bench.peers [--steps 200000] [--rounds 1]
+- ``throughput``: agent steps per second over ``--steps`` (200,000) training steps, the whole
+  command's wall time (imports, compilation, env start-up, training; no evaluation);
+- ``wall``: training for the same wall time (``--minutes``, 30), each peer's step count its
+  throughput times that time (our trainer anneals over ``--steps``, so a run cannot just be cut),
+  then ``--episodes`` (100) greedy test episodes. Its run directory, under
+  ``runs/bench_peers/<task>/<peer>/``, lets ours and Sample Factory resume after a stop; SB3 has
+  no checkpoints and starts again.
+
+After each part the parts are merged into ``results/bench_peers.json``: every figure, and ratios
+to ours (Sample Factory against ``ours_vrbfn`` and ``ours_cnn``, SB3 against ``ours_cnn``) where
+both parts were made on the same machine type. Timings need the cores to themselves: the load
+average at each part's start is in its record.
+
+    python -m experiments.bench.peers [--tasks dtc hgs] [--peers ...] [--parts throughput wall]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
-import statistics
+import math
+import os
+import shlex
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import NamedTuple
 
-from experiments.bench.common import write_result
+from vrbfn_jax import record
 
 ROOT = Path(__file__).resolve().parents[2]
-SB3_SETTINGS = {"n_envs": 8, "n_steps": 128, "n_epochs": 4, "batch_size": 256, "lr": 2.5e-4}
+RESULTS = ROOT / "results"
+SF_PYTHON = ROOT / ".venv-sf" / "bin" / "python"
+TASKS = ("dtc", "hgs")
+PARTS = ("throughput", "wall")
 
 
-def _sb3_main(steps: int, seed: int) -> None:
-    """The SB3 side, run as its own process (``--sb3``)."""
-    import torch
-    from stable_baselines3 import PPO
-    from stable_baselines3.common.monitor import Monitor
-    from stable_baselines3.common.vec_env import SubprocVecEnv
-
-    import vrbfn_jax.envs as envs
-
-    torch.set_num_threads(2)
-
-    def make(i):
-        # Monitor writes SB3's own episode record over ours (a different layout).
-        return lambda: Monitor(envs.make("hgs"))
-
-    s = SB3_SETTINGS
-    venv = SubprocVecEnv([make(i) for i in range(s["n_envs"])])
-    venv.seed(seed)
-    model = PPO(
-        "CnnPolicy",
-        venv,
-        n_steps=s["n_steps"],
-        n_epochs=s["n_epochs"],
-        batch_size=s["batch_size"],
-        learning_rate=s["lr"],
-        seed=seed,
-        device="cpu",
-        verbose=0,
-    )
-    model.learn(total_timesteps=steps)
-    venv.close()
+class Peer(NamedTuple):
+    label: str
+    against: tuple[str, ...]  # which of ours its ratios use
 
 
-def _time(cmd: list[str]) -> float:
-    t0 = time.perf_counter()
-    subprocess.run(cmd, cwd=ROOT, check=True, stdout=subprocess.DEVNULL)
-    return time.perf_counter() - t0
+PEERS = {
+    "ours_vrbfn": Peer("ours, VRBFN (experiments.train --method vrbfn)", ()),
+    "ours_cnn": Peer("ours, the paper's CNN (experiments.train --method cnn)", ()),
+    "sb3_cnn_policy": Peer("SB3 PPO, CnnPolicy (NatureCNN)", ("ours_cnn",)),
+    "sb3_our_cnn": Peer("SB3 PPO, the paper's CNN and our cnn settings", ("ours_cnn",)),
+    "sample_factory": Peer("Sample Factory 2.1.1 APPO, its Doom model", ("ours_vrbfn", "ours_cnn")),
+}
 
 
-def commands(steps: int, runs: str) -> dict[str, list[str]]:
+class PeerError(RuntimeError):
+    """A peer's command failed, or a part it needs is missing: one line."""
+
+
+def train_command(peer: str, task: str, steps: int, workdir: Path, episodes: int) -> list[str]:
+    """The command that trains ``peer`` on ``task`` for ``steps`` agent steps in ``workdir``
+    (ours also runs its ``episodes`` test episodes; 0 for none)."""
     py = sys.executable
+    if peer.startswith("ours_"):
+        return [
+            *(py, "-m", "experiments.train", "--env", task, "--method", peer.removeprefix("ours_")),
+            *("--steps", str(steps), "--eval-episodes", str(episodes), "--runs", str(workdir)),
+        ]
+    if peer.startswith("sb3_"):
+        policy = peer.removeprefix("sb3_")
+        return [
+            *(py, "-m", "experiments.bench.sb3_peer", "train", "--task", task),
+            *("--policy", policy, "--steps", str(steps), "--out", str(workdir / "model.zip")),
+        ]
+    script = str(ROOT / "experiments" / "bench" / "sf_peer.py")
+    return [str(SF_PYTHON), script, "train", "--task", task, "--steps", str(steps),
+            "--train-dir", str(workdir)]  # fmt: skip
+
+
+def eval_command(peer: str, task: str, episodes: int, workdir: Path) -> list[str]:
+    """The test episodes of a peer's trained model (ours: in its training command)."""
+    if peer.startswith("sb3_"):
+        return [sys.executable, "-m", "experiments.bench.sb3_peer", "eval", "--task", task,
+                "--episodes", str(episodes), "--out", str(workdir / "model.zip")]  # fmt: skip
+    script = str(ROOT / "experiments" / "bench" / "sf_peer.py")
+    return [str(SF_PYTHON), script, "eval", "--task", task, "--episodes", str(episodes),
+            "--train-dir", str(workdir)]  # fmt: skip
+
+
+def _run(cmd: list[str], log: Path) -> tuple[float, dict]:
+    """Runs ``cmd`` (its output to ``log``); its wall time and the JSON of its last stdout line
+    (``{}`` if none)."""
+    log.parent.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    with open(log, "a") as f:
+        f.write(f"$ {shlex.join(cmd)}\n")
+        f.flush()
+        proc = subprocess.run(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=f, text=True)
+        f.write(proc.stdout)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise PeerError(f"`{shlex.join(cmd[:4])} ...` exited {proc.returncode}; see {log}")
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
+    return wall, (json.loads(lines[-1]) if lines else {})
+
+
+def _ours_steps(steps: int, num_envs: int = 8, rollout: int = 128) -> int:
+    """The env steps our trainer runs for ``--steps``: whole updates of 8 x 128."""
+    return steps // (num_envs * rollout) * num_envs * rollout
+
+
+def planned_steps(steps_per_s: float, minutes: float) -> int:
+    """The steps a peer trains for in ``minutes`` at its measured speed; one of our updates at
+    least (8 x 128 steps), the least our trainer runs."""
+    return max(int(steps_per_s * minutes * 60), _ours_steps(1024))
+
+
+def score(returns: list[float] | None = None, summary: dict | None = None) -> dict:
+    """Mean, std, n and the normal 95 % interval of the mean, from the episodes' returns or
+    from our ``eval.json``'s ``{"episodes", "native_return": {"mean", "std"}}``."""
+    if returns is not None:
+        n = len(returns)
+        mean = sum(returns) / n
+        std = math.sqrt(sum((r - mean) ** 2 for r in returns) / n)
+    else:
+        n = summary["episodes"]
+        mean, std = summary["native_return"]["mean"], summary["native_return"]["std"]
+    half = 1.96 * std / math.sqrt(n) if n > 1 else float("nan")
+    return {"mean": mean, "std": std, "episodes": n, "ci95": [mean - half, mean + half]}
+
+
+def part_path(results: Path, task: str, peer: str, part: str) -> Path:
+    return results / "peers" / task / f"{peer}-{part}.json"
+
+
+def read_part(results: Path, task: str, peer: str, part: str) -> dict | None:
+    path = part_path(results, task, peer, part)
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def throughput(peer: str, task: str, steps: int, runs: Path) -> dict:
+    with tempfile.TemporaryDirectory(prefix="bench_peers_") as tmp:
+        cmd = train_command(peer, task, steps, Path(tmp), episodes=0)
+        wall, out = _run(cmd, runs / "logs" / f"{task}-{peer}.log")
+    done = out.get("steps") or _ours_steps(steps)
+    return {"steps": done, "command_wall_s": round(wall, 1), "steps_per_s": round(done / wall, 1)}
+
+
+def wall(peer: str, task: str, minutes: float, episodes: int, results: Path, runs: Path) -> dict:
+    tp = read_part(results, task, peer, "throughput")
+    if tp is None:
+        raise PeerError(f"{task} {peer}: the wall part needs its throughput part first")
+    steps = planned_steps(tp["steps_per_s"], minutes)
+    workdir = runs / task / peer
+    resumed = workdir.exists()
+    log = runs / "logs" / f"{task}-{peer}-wall.log"
+    train_wall, out = _run(train_command(peer, task, steps, workdir, episodes), log)
+    if peer.startswith("ours_"):
+        method = peer.removeprefix("ours_")
+        ev = json.loads((workdir / task / method / "seed0" / "eval.json").read_text())
+        train_wall -= ev["wall_s"]  # our command ran its test episodes too
+        result = score(summary=ev)
+    else:
+        _, ev = _run(eval_command(peer, task, episodes, workdir), log)
+        result = score(returns=ev["returns"])
     return {
-        "ours": [
-            *(py, "-m", "experiments.train", "--env", "hgs", "--steps", str(steps)),
-            *("--eval-episodes", "0", "--runs", runs, "--overwrite"),
-        ],
-        "ours_actors": [
-            *(py, "-m", "experiments.train", "--env", "hgs", "--steps", str(steps)),
-            *("--eval-episodes", "0", "--runs", runs, "--overwrite", "--actors", "2"),
-        ],
-        "ours_actors_tiled": [
-            *(py, "-m", "experiments.train", "--env", "hgs", "--steps", str(steps)),
-            *("--eval-episodes", "0", "--runs", runs, "--overwrite", "--actors", "2"),
-            *("--vrbfn.tile", "8"),
-        ],
-        "sb3": [py, "-m", "experiments.bench.peers", "--sb3", "--steps", str(steps)],
+        "steps": out.get("steps") or _ours_steps(steps),
+        "planned_minutes": minutes,
+        "train_wall_s": round(train_wall, 1),
+        "resumed": resumed,
+        "native_return": result,
     }
+
+
+def _ratio(a: float, b: float) -> float | None:
+    return round(a / b, 3) if b > 0 and a >= 0 else None
+
+
+def merge(results: Path) -> dict:
+    """Every part, and each peer's ratios to ours on the same machine type."""
+    tasks: dict = {}
+    for task in TASKS:
+        for peer in PEERS:
+            for part in PARTS:
+                got = read_part(results, task, peer, part)
+                if got is not None:
+                    tasks.setdefault(task, {}).setdefault(peer, {})[part] = got
+    ratios: dict = {}
+    for task, peers in tasks.items():
+        for peer, parts in peers.items():
+            for ours in PEERS[peer].against:
+                mine = peers.get(ours, {})
+                row = {}
+                for part in PARTS:
+                    a, b = parts.get(part), mine.get(part)
+                    if a is None or b is None:
+                        continue
+                    if a["record"]["machine"]["type"] != b["record"]["machine"]["type"]:
+                        row[part] = "n/a: other machine types"
+                    elif part == "throughput":
+                        row["steps_per_s"] = _ratio(a["steps_per_s"], b["steps_per_s"])
+                    else:
+                        sa, sb = a["native_return"]["mean"], b["native_return"]["mean"]
+                        row["score"] = _ratio(sa, sb)
+                        row["score_difference"] = round(sa - sb, 3)
+                if row:
+                    ratios.setdefault(task, {})[f"{peer}/{ours}"] = row
+    return {
+        "peers": {k: p.label for k, p in PEERS.items()},
+        "tasks": tasks,
+        "ratios": ratios,
+        "sample_factory_differences": _sf_differences(),
+    }
+
+
+def _sf_differences() -> dict:
+    from experiments.bench import sf_peer
+
+    return sf_peer.DIFFERENCES
+
+
+def _load() -> float:
+    return round(os.getloadavg()[0], 2)
+
+
+def run_part(peer: str, task: str, part: str, args) -> Path:
+    cmd = ["python", "-m", "experiments.bench.peers", "--tasks", task, "--peers", peer,
+           "--parts", part, "--steps", str(args.steps), "--minutes", str(args.minutes),
+           "--episodes", str(args.episodes)]  # fmt: skip
+    stamp = dataclasses.replace(record.begin(), python=shlex.join(cmd))
+    load = _load()
+    if part == "throughput":
+        figures = throughput(peer, task, args.steps, args.runs)
+    else:
+        figures = wall(peer, task, args.minutes, args.episodes, args.results, args.runs)
+    figures = {"peer": peer, "task": task, "part": part, "load_at_start": load, **figures}
+    path = part_path(args.results, task, peer, part)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return record.write_json(path, figures, stamp)
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--steps", type=int, default=200_000)
-    ap.add_argument("--rounds", type=int, default=1)
-    ap.add_argument("--sb3", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--tasks", nargs="+", default=list(TASKS))
+    ap.add_argument("--peers", nargs="+", default=list(PEERS))
+    ap.add_argument("--parts", nargs="+", default=list(PARTS))
+    ap.add_argument("--steps", type=int, default=200_000, help="throughput: training steps")
+    ap.add_argument("--minutes", type=float, default=30.0, help="wall: training minutes")
+    ap.add_argument("--episodes", type=int, default=100, help="wall: test episodes")
+    ap.add_argument("--redo", action="store_true", help="run parts already written again")
+    ap.add_argument("--results", type=Path, default=RESULTS, help="where the parts go")
+    ap.add_argument("--runs", type=Path, default=ROOT / "runs" / "bench_peers",
+                    help="the wall parts' run directories and every command's log")  # fmt: skip
     args = ap.parse_args(argv)
-    if args.sb3:
-        _sb3_main(args.steps, seed=0)
-        return 0
-    try:
-        import stable_baselines3  # noqa: F401
-    except ImportError:
-        print(
-            "error: SB3 is not installed; run `make bench-peers` (it installs it)", file=sys.stderr
-        )
-        return 2
-    walls: dict[str, list[float]] = {k: [] for k in commands(args.steps, "")}
-    with tempfile.TemporaryDirectory(prefix="bench_peers_") as runs:
-        for r in range(args.rounds):
-            for name, cmd in commands(args.steps, runs).items():
-                walls[name].append(_time(cmd))
-                print(f"round {r + 1}: {name} {walls[name][-1]:.1f} s", flush=True)
-    med = {k: statistics.median(v) for k, v in walls.items()}
-    figures = {
-        "settings": {"env": "hgs", "steps": args.steps, "rounds": args.rounds, "sb3": SB3_SETTINGS},
-        "command_wall_s": walls,
-        "steps_per_s": {k: round(args.steps / v, 1) for k, v in med.items()},
-        "ratio_sb3_to_ours": round(med["sb3"] / med["ours"], 2),
-        "ratio_sb3_to_ours_actors": round(med["sb3"] / med["ours_actors"], 2),
-        "ratio_sb3_to_ours_actors_tiled": round(med["sb3"] / med["ours_actors_tiled"], 2),
-        "target_ratio": ">= 4",
-    }
-    cmd = f"python -m experiments.bench.peers --steps {args.steps} --rounds {args.rounds}"
-    path = write_result("bench_peers", figures, cmd)
-    print(json.dumps(figures, indent=2))
-    print(f"wrote {path}")
+    args.results, args.runs = args.results.resolve(), args.runs.resolve()
+    for name, given, allowed in (("task", args.tasks, TASKS), ("peer", args.peers, PEERS),
+                                 ("part", args.parts, PARTS)):  # fmt: skip
+        bad = [g for g in given if g not in allowed]
+        if bad:
+            ap.error(f"unknown {name} {bad[0]!r}; allowed: {', '.join(allowed)}")
+    if args.steps <= 0 or args.minutes <= 0 or args.episodes <= 0:
+        ap.error("--steps, --minutes and --episodes must be > 0")
+    if "sample_factory" in args.peers and not SF_PYTHON.exists():
+        ap.error(f"Sample Factory's venv {SF_PYTHON.parent.parent} is missing: make bench-peers")
+    record.invoked("experiments.bench.peers", sys.argv[1:] if argv is None else argv)
+    for part in PARTS:  # every throughput first: the wall parts take their step counts from it
+        if part not in args.parts:
+            continue
+        for task in args.tasks:
+            for peer in args.peers:
+                if read_part(args.results, task, peer, part) is not None and not args.redo:
+                    print(f"{task} {peer} {part}: done before, skipped", flush=True)
+                    continue
+                if _load() > 0.5:
+                    print(f"warning: load average {_load()}: a timing wants idle cores", flush=True)
+                try:
+                    path = run_part(peer, task, part, args)
+                except PeerError as err:
+                    print(f"error: {err}", file=sys.stderr)
+                    return 1
+                print(f"{task} {peer} {part}: {path}", flush=True)
+                record.write_json(
+                    args.results / "bench_peers.json", merge(args.results), record.begin()
+                )
     return 0
 
 

@@ -1,0 +1,143 @@
+"""make bench-peers: SB3's copy of the paper's CNN against ours, Sample Factory's task config,
+the parts' bookkeeping (skip, merge, ratios on one machine type) and bad input."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from experiments.bench import peers, sf_peer
+from vrbfn_jax import cnn
+
+
+def test_sb3_paper_cnn_matches_ours():
+    import torch
+
+    from experiments.bench.sb3_peer import PaperCNN, load_flax
+
+    frames = np.random.default_rng(0).integers(0, 256, (3, 64, 64, 3), dtype=np.uint8)
+    enc = cnn.Encoder()
+    params = enc.init(jax.random.PRNGKey(1), frames)["params"]
+    ours = np.asarray(enc.apply({"params": params}, frames))
+    net = PaperCNN()
+    load_flax(net, params)
+    x = torch.from_numpy(frames).permute(0, 3, 1, 2).float() / 255.0  # what SB3 feeds it
+    with torch.no_grad():
+        theirs = net(x).numpy()
+    assert theirs.shape == ours.shape == (3, 576)
+    np.testing.assert_allclose(theirs, ours, rtol=1e-4, atol=1e-5)
+    n_torch = sum(p.numel() for p in net.parameters())
+    assert n_torch == sum(x.size for x in jax.tree_util.tree_leaves(params))
+
+
+@pytest.mark.parametrize("task", sorted(sf_peer.TASKS))
+def test_sample_factory_config_is_our_task(task, tmp_path):
+    import vizdoom as vzd
+
+    from vrbfn_jax.envs.doom import SCENARIOS
+
+    path = sf_peer.write_config(task, str(tmp_path))
+    text = open(path).read()
+    assert "render_hud = true" in text
+    assert (tmp_path / f"{SCENARIOS[task].cfg}.wad").exists()
+    game = vzd.DoomGame()
+    game.load_config(path)
+    game.set_window_visible(False)
+    game.set_sound_enabled(False)
+    game.init()
+    try:
+        names = [b.name for b in game.get_available_buttons()]
+        assert tuple(names) == SCENARIOS[task].buttons
+        assert game.get_episode_timeout() == 2100
+    finally:
+        game.close()
+
+
+def test_sample_factory_counts_frames():
+    argv = sf_peer.sf_argv("hgs", 1000, "/tmp/x", 0)
+    assert f"--train_for_env_steps={1000 * sf_peer.FRAME_SKIP}" in argv
+    assert "--env=vrbfn_hgs" in argv
+
+
+def test_score_matches_numpy():
+    r = [1.0, 3.0, 2.0, 6.0]
+    s = peers.score(returns=r)
+    assert s["mean"] == pytest.approx(np.mean(r)) and s["std"] == pytest.approx(np.std(r))
+    half = 1.96 * np.std(r) / 2
+    assert s["ci95"] == pytest.approx([np.mean(r) - half, np.mean(r) + half])
+    ours = peers.score(summary={"episodes": 4, "native_return": {"mean": 3.0, "std": 1.0}})
+    assert ours["ci95"] == pytest.approx([3.0 - 0.98, 3.0 + 0.98])
+
+
+def _part(tmp, task, peer, part, machine="A [1]", **fig):
+    path = tmp / "peers" / task / f"{peer}-{part}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"record": {"machine": {"type": machine}}, **fig}))
+
+
+def test_merge_ratios_only_on_one_machine_type(tmp_path):
+    _part(tmp_path, "hgs", "ours_cnn", "throughput", steps_per_s=400.0)
+    _part(tmp_path, "hgs", "sb3_our_cnn", "throughput", steps_per_s=100.0)
+    _part(tmp_path, "hgs", "ours_vrbfn", "throughput", machine="B [2]", steps_per_s=1000.0)
+    _part(tmp_path, "hgs", "sample_factory", "throughput", steps_per_s=200.0)
+    ret = {"native_return": {"mean": 500.0}}
+    _part(tmp_path, "hgs", "ours_cnn", "wall", **ret)
+    _part(tmp_path, "hgs", "sample_factory", "wall", native_return={"mean": 1000.0})
+    got = peers.merge(tmp_path)["ratios"]["hgs"]
+    assert got["sb3_our_cnn/ours_cnn"] == {"steps_per_s": 0.25}
+    assert got["sample_factory/ours_vrbfn"] == {"throughput": "n/a: other machine types"}
+    assert got["sample_factory/ours_cnn"] == {
+        "steps_per_s": 0.5,
+        "score": 2.0,
+        "score_difference": 500.0,
+    }
+    assert "sb3_cnn_policy/ours_cnn" not in got  # no part: no ratio
+
+
+def test_wall_part_needs_its_throughput(tmp_path):
+    with pytest.raises(peers.PeerError, match="throughput part first"):
+        peers.wall("sb3_our_cnn", "dtc", 1.0, 10, tmp_path, tmp_path / "runs")
+
+
+def test_done_parts_are_skipped(tmp_path, monkeypatch, capsys):
+    _part(tmp_path, "dtc", "ours_vrbfn", "throughput", steps_per_s=1.0)
+    monkeypatch.setattr(peers, "run_part", lambda *a: pytest.fail("ran a finished part"))
+    args = ["--tasks", "dtc", "--peers", "ours_vrbfn", "--parts", "throughput"]
+    args += ["--results", str(tmp_path)]
+    assert peers.main(args) == 0
+    assert "done before, skipped" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "argv, says",
+    [
+        (["--peers", "cleanrl"], "unknown peer 'cleanrl'; allowed: ours_vrbfn"),
+        (["--tasks", "mwh"], "unknown task 'mwh'; allowed: dtc, hgs"),
+        (["--minutes", "0"], "must be > 0"),
+    ],
+)
+def test_bad_input_is_one_line(argv, says, capsys):
+    with pytest.raises(SystemExit) as exc:
+        peers.main(argv)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert says in err[-1]
+
+
+@pytest.mark.slow
+def test_ours_end_to_end(tmp_path):
+    """Both parts of one peer through the real commands: a tiny throughput, then a wall part
+    whose step count comes from it, its test episodes and the merged file."""
+    args = ["--tasks", "dtc", "--peers", "ours_vrbfn", "--steps", "1024", "--minutes", "0.4"]
+    args += ["--episodes", "2", "--results", str(tmp_path), "--runs", str(tmp_path / "runs")]
+    assert peers.main(args) == 0
+    tp = json.loads((tmp_path / "peers" / "dtc" / "ours_vrbfn-throughput.json").read_text())
+    assert tp["steps"] == 1024 and tp["steps_per_s"] > 0 and tp["record"]["commit"]
+    wall = json.loads((tmp_path / "peers" / "dtc" / "ours_vrbfn-wall.json").read_text())
+    assert wall["steps"] == peers._ours_steps(peers.planned_steps(tp["steps_per_s"], 0.4))
+    assert wall["native_return"]["episodes"] == 2 and not wall["resumed"]
+    merged = json.loads((tmp_path / "bench_peers.json").read_text())
+    assert set(merged["tasks"]["dtc"]["ours_vrbfn"]) == {"throughput", "wall"}
