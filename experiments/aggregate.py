@@ -18,7 +18,7 @@ import json
 import sys
 from pathlib import Path
 
-from experiments.reports import figures, native, tables
+from experiments.reports import figures, native, peers, tables
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,6 +65,9 @@ def build(cfg: AggregateConfig, argv: list[str]) -> list[Path]:
     if cfg.policy == "greedy" and (text := native.markdown()):
         written.append(out / "native.md")
         written[-1].write_text(f"# The JAX-native agent on MinAtar\n\n{text}\n{made}\n")
+    if cfg.policy == "greedy" and (text := peers.markdown()):
+        written.append(out / "peers.md")
+        written[-1].write_text(f"# Our trainer beside its peers\n\n{text}\n{made}\n")
     figs = (
         figures.build(_budget(runs, cfg.steps), out / "figures", cfg.policy) if cfg.figures else []
     )

@@ -141,3 +141,22 @@ def test_ours_end_to_end(tmp_path):
     assert wall["native_return"]["episodes"] == 2 and not wall["resumed"]
     merged = json.loads((tmp_path / "bench_peers.json").read_text())
     assert set(merged["tasks"]["dtc"]["ours_vrbfn"]) == {"throughput", "wall"}
+
+
+def test_report_names_which_of_ours_each_ratio_uses(tmp_path):
+    from experiments.reports import peers as report
+
+    rec = {"machine": {"type": "AMD EPYC [1]"}, "date": "2026-12-23T00:00:00"}
+    for peer, sps in (("ours_vrbfn", 1000.0), ("ours_cnn", 400.0), ("sample_factory", 200.0)):
+        _part(tmp_path, "hgs", peer, "throughput", machine="AMD EPYC [1]", steps_per_s=sps)
+    path = tmp_path / "bench_peers.json"
+    merged = peers.merge(tmp_path)
+    for parts in merged["tasks"]["hgs"].values():
+        parts["throughput"]["record"] = rec
+    path.write_text(json.dumps(merged))
+    md = report.markdown(path)
+    row = next(line for line in md.splitlines() if "Sample Factory" in line)
+    assert "| 200 | 0.20x `vrbfn`, 0.50x `cnn` | no run | - |" in row
+    old = tmp_path / "old.json"
+    old.write_text(json.dumps({"ratio_sb3_to_ours": 2.4}))  # the layout before the parts
+    assert report.markdown(old) == ""

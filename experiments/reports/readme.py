@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from experiments.reports import figures, native, tables
+from experiments.reports import figures, native, peers, tables
 
 ROOT = Path(__file__).resolve().parents[2]
 RESULTS = ROOT / "results"
@@ -261,8 +261,8 @@ def variants() -> str:
 
 
 def speed() -> str:
-    """The benchmarks: each method against vrbfn, the pipeline's modes, and the SB3 peer."""
-    bm, bt, bp = _load("bench_methods"), _load("bench_train"), _load("bench_peers")
+    """The benchmarks: each method against vrbfn, and the pipeline's modes."""
+    bm, bt = _load("bench_methods"), _load("bench_train")
     base = bm["methods"]["vrbfn"]["end_to_end_steps_per_s"]
     rows = [
         f"| `{m}` | {v['end_to_end_steps_per_s']:,.0f} | {v['ratio_to_vrbfn']:.2f}x |"
@@ -276,10 +276,7 @@ def speed() -> str:
         f"`make bench`'s `bench_methods`: {bm['settings']['steps']:,} steps each, `vrbfn` at "
         f"{base:,.0f} env-steps/s in the same run "
         f"(`results/bench_methods.json`, {bm['record']['date'][:10]}, "
-        f"{tables.machine_id(bm['record']['machine']['type'])}). "
-        + _train_line(bt)
-        + " "
-        + _peers_line(bp),
+        f"{tables.machine_id(bm['record']['machine']['type'])}). " + _train_line(bt),
     ]
     return "\n".join(lines)
 
@@ -296,14 +293,9 @@ def _train_line(bt: dict) -> str:
     )
 
 
-def _peers_line(bp: dict) -> str:
-    return (
-        f"A whole 200k-step hgs command takes x{bp['ratio_sb3_to_ours']:.2f} less time than "
-        "Stable-Baselines3's PPO `CnnPolicy` on the same env "
-        f"(x{bp['ratio_sb3_to_ours_actors']:.2f} with `--actors 2`; `make bench-peers`, "
-        "`results/bench_peers.json`, "
-        f"{bp['record']['date'][:10]})."
-    )
+def peers_block() -> str:
+    """Our trainer beside Sample Factory and SB3 (``results/bench_peers.json``), or why not."""
+    return peers.markdown().strip() or "No run of `make bench-peers` is committed yet."
 
 
 def native_agent() -> str:

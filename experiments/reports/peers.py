@@ -1,0 +1,78 @@
+"""Our trainer beside its peers (``make bench-peers``): throughput and the score at equal wall
+time per task and peer, each as a ratio to the run of ours it is compared with.
+
+Place in the data flow: ``results/peers/<task>/<peer>-<part>.json`` -> ``bench_peers.json``
+(``experiments.bench.peers.merge``) -> :func:`markdown` (``make tables`` writes it to
+``results/peers.md``, and the README's block of the same name).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from experiments.reports import tables
+
+PATH = Path(__file__).resolve().parents[2] / "results" / "bench_peers.json"
+OURS = {"ours_vrbfn": "`vrbfn`", "ours_cnn": "`cnn`"}
+
+
+def _ratios(merged: dict, task: str, peer: str, key: str) -> str:
+    """``"0.41x `vrbfn`, 0.95x `cnn`"``: the peer's ``key`` ratio to each of ours it has."""
+    out = []
+    for pair, row in merged["ratios"].get(task, {}).items():
+        name, ours = pair.split("/")
+        if name == peer and key in row:
+            value = row[key]
+            out.append(f"{value:.2f}x {OURS[ours]}" if value is not None else f"n/a {OURS[ours]}")
+    return ", ".join(out) or "-"
+
+
+def _wall_cell(w: dict | None) -> str:
+    if w is None:
+        return "no run"
+    s = w["native_return"]
+    low, high = (tables._num(v) for v in s["ci95"])
+    return (
+        f"**{tables._num(s['mean'])}** [{low}, {high}] after {w['steps']:,} steps in "
+        f"{w['train_wall_s'] / 60:.0f} min"
+    )
+
+
+def markdown(path: Path = PATH) -> str:
+    """The table, or ``""`` while ``bench_peers.json`` has no part in this layout."""
+    if not path.exists():
+        return ""
+    merged = json.loads(path.read_text())
+    if "tasks" not in merged:
+        return ""
+    rows, types, dates = [], set(), set()
+    for task, peers in sorted(merged["tasks"].items()):
+        for peer in merged["peers"]:
+            parts = peers.get(peer)
+            if not parts:
+                continue
+            tp = parts.get("throughput")
+            for p in parts.values():
+                types.add(tables.machine_id(p["record"]["machine"]["type"]))
+                dates.add(p["record"]["date"][:10])
+            sps = f"{tp['steps_per_s']:,.0f}" if tp else "no run"
+            rows.append(
+                f"| {task} | {merged['peers'][peer]} | {sps} | "
+                f"{_ratios(merged, task, peer, 'steps_per_s')} | "
+                f"{_wall_cell(parts.get('wall'))} | {_ratios(merged, task, peer, 'score')} |"
+            )
+    return "\n".join(
+        [
+            "Whole commands on the same 2 cores, one at a time (`make bench-peers`; "
+            f"{', '.join(sorted(dates))}; {', '.join(sorted(types))}). Throughput: agent steps "
+            "per second over a 200,000-step training command, start-up included. Equal wall "
+            "time: each trains for the steps its throughput gives in 30 min, then 100 greedy "
+            "test episodes, their mean native return and its normal 95 % interval. Ratios: the "
+            "peer's figure over ours, on one machine type.",
+            "",
+            "| task | peer | steps/s | against ours | return at equal wall time | against ours |",
+            "|---|---|---|---|---|---|",
+            *rows,
+        ]
+    )
