@@ -160,3 +160,13 @@ def test_report_names_which_of_ours_each_ratio_uses(tmp_path):
     old = tmp_path / "old.json"
     old.write_text(json.dumps({"ratio_sb3_to_ours": 2.4}))  # the layout before the parts
     assert report.markdown(old) == ""
+
+
+def test_cpu_busy_reads_proc_stat(tmp_path, monkeypatch):
+    stat = tmp_path / "stat"
+    lines = iter(["cpu  100 0 100 800 0 0 0 0 0 0\n", "cpu  250 0 150 900 0 0 0 0 0 0\n"])
+    monkeypatch.setattr(peers.time, "sleep", lambda s: stat.write_text(next(lines)))
+    stat.write_text("cpu  0 0 0 0 0 0 0 0 0 0\n")
+    stat.write_text(next(lines))
+    assert peers.cpu_busy(0.0, stat) == pytest.approx(200 / 300, abs=1e-3)  # 200 of 300 ticks
+    assert peers.cpu_busy(0.0, tmp_path / "none") is None

@@ -23,8 +23,8 @@ Two parts for each (peer, task), each its own invocation with its own record, wr
 
 After each part the parts are merged into ``results/bench_peers.json``: every figure, and ratios
 to ours (Sample Factory against ``ours_vrbfn`` and ``ours_cnn``, SB3 against ``ours_cnn``) where
-both parts were made on the same machine type. Timings need the cores to themselves: the load
-average at each part's start is in its record.
+both parts were made on the same machine type. Timings need the cores to themselves: the share
+of CPU time busy just before each part is in its figures.
 
     python -m experiments.bench.peers [--tasks dtc hgs] [--peers ...] [--parts throughput wall]
 """
@@ -35,7 +35,6 @@ import argparse
 import dataclasses
 import json
 import math
-import os
 import shlex
 import subprocess
 import sys
@@ -233,8 +232,24 @@ def _sf_differences() -> dict:
     return sf_peer.DIFFERENCES
 
 
-def _load() -> float:
-    return round(os.getloadavg()[0], 2)
+def cpu_busy(seconds: float = 2.0, stat: Path = Path("/proc/stat")) -> float | None:
+    """The share of the machine's CPU time spent busy over the next ``seconds``, from
+    ``/proc/stat`` (``None`` where there is none). Unlike the load average, it does not carry
+    the last part's load into the next."""
+
+    def sample():
+        fields = [int(v) for v in stat.read_text().split("\n", 1)[0].split()[1:]]
+        idle = fields[3] + (fields[4] if len(fields) > 4 else 0)  # idle + iowait
+        return sum(fields), idle
+
+    try:
+        total0, idle0 = sample()
+        time.sleep(seconds)
+        total1, idle1 = sample()
+    except (OSError, ValueError, IndexError):
+        return None
+    spent = total1 - total0
+    return round(1 - (idle1 - idle0) / spent, 3) if spent > 0 else None
 
 
 def run_part(peer: str, task: str, part: str, args) -> Path:
@@ -242,12 +257,12 @@ def run_part(peer: str, task: str, part: str, args) -> Path:
            "--parts", part, "--steps", str(args.steps), "--minutes", str(args.minutes),
            "--episodes", str(args.episodes)]  # fmt: skip
     stamp = dataclasses.replace(record.begin(), python=shlex.join(cmd))
-    load = _load()
+    busy = cpu_busy()
     if part == "throughput":
         figures = throughput(peer, task, args.steps, args.runs)
     else:
         figures = wall(peer, task, args.minutes, args.episodes, args.results, args.runs)
-    figures = {"peer": peer, "task": task, "part": part, "load_at_start": load, **figures}
+    figures = {"peer": peer, "task": task, "part": part, "cpu_busy_at_start": busy, **figures}
     path = part_path(args.results, task, peer, part)
     path.parent.mkdir(parents=True, exist_ok=True)
     return record.write_json(path, figures, stamp)
@@ -285,8 +300,8 @@ def main(argv=None) -> int:
                 if read_part(args.results, task, peer, part) is not None and not args.redo:
                     print(f"{task} {peer} {part}: done before, skipped", flush=True)
                     continue
-                if _load() > 0.5:
-                    print(f"warning: load average {_load()}: a timing wants idle cores", flush=True)
+                if (busy := cpu_busy(1.0)) is not None and busy > 0.2:
+                    print(f"warning: the CPUs are {busy:.0%} busy: a timing wants them idle")
                 try:
                     path = run_part(peer, task, part, args)
                 except PeerError as err:
