@@ -109,6 +109,7 @@ def test_done_parts_are_skipped(tmp_path, monkeypatch, capsys):
     args += ["--results", str(tmp_path)]
     assert peers.main(args) == 0
     assert "done before, skipped" in capsys.readouterr().out
+    assert json.loads((tmp_path / "bench_peers.json").read_text())["tasks"]["dtc"]  # merged
 
 
 @pytest.mark.parametrize(

@@ -308,10 +308,15 @@ def main(argv=None) -> int:
                     print(f"error: {err}", file=sys.stderr)
                     return 1
                 print(f"{task} {peer} {part}: {path}", flush=True)
-                record.write_json(
-                    args.results / "bench_peers.json", merge(args.results), record.begin()
-                )
+                write_merged(args.results)  # after each part: a stopped bench keeps what it did
+    write_merged(args.results)
     return 0
+
+
+def write_merged(results: Path) -> None:
+    """``bench_peers.json``: :func:`merge` of every part under ``results``, if there is one."""
+    if any((results / "peers").glob("*/*.json")):
+        record.write_json(results / "bench_peers.json", merge(results), record.begin())
 
 
 if __name__ == "__main__":
