@@ -315,14 +315,23 @@ DRAIN_S = 30.0
 
 def _run_sync_drained(coro):
     """Orbax's ``asyncio_utils._run_sync_via_new_loop`` (each synchronous save's coroutine on an
-    event loop of its own, closed after it), but the loop closes only once every task on it has
-    finished. When one write of a save fails (a full disk), the save's coroutine raises while
-    its other TensorStore writes are still in flight; their completion callbacks, from
-    TensorStore's threads, then post to a loop that Orbax has closed, and each prints a
-    traceback (``RuntimeError: Event loop is closed``) after the save's error has been
-    reported. Waiting for them (each ends at once: it writes or fails) ends those callbacks
-    on the open loop. A task still pending after ``DRAIN_S`` is cancelled."""
+        event loop of its own, closed after it), but the loop closes only once every task on it has
+        finished. When one write of a save fails (a full disk), the save's coroutine raises while
+        its other TensorStore writes are still in flight; their completion callbacks, from
+        TensorStore's threads, then post to a loop that Orbax has closed, and each prints a
+        traceback (``RuntimeError: Event loop is closed``) after the save's error has been
+        reported. Waiting for them (each ends at once: it writes or fails) ends those callbacks
+        on the open loop. A task still pending after ``DRAIN_S`` is cancelled, and the exceptions of
+    the tasks that failed beside the save's own are taken as read."""
     loop = asyncio.new_event_loop()
+    created: list[asyncio.Task] = []
+
+    def task_factory(loop, coro, **kwargs):
+        task = asyncio.Task(coro, loop=loop, **kwargs)
+        created.append(task)
+        return task
+
+    loop.set_task_factory(task_factory)
     try:
         asyncio.set_event_loop(loop)
         return loop.run_until_complete(coro)
@@ -334,6 +343,12 @@ def _run_sync_drained(coro):
                 task.cancel()
             if late:
                 loop.run_until_complete(asyncio.gather(*late, return_exceptions=True))
+        # The save reports its failure once, as its own error. Its other writes that failed
+        # too, finished before or during the drain, hold exceptions nobody awaited; asyncio
+        # would log each ("Task exception was never retrieved") when it is collected.
+        for task in created:
+            if task.done() and not task.cancelled():
+                task.exception()
         asyncio.set_event_loop(None)
         loop.close()
 

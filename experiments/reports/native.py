@@ -65,8 +65,27 @@ def _speed(root: Path) -> list[str]:
     return lines
 
 
-def markdown(root: Path = ROOT) -> str:
-    """The returns table per budget, then the speed tables; "" when nothing has run."""
+def speed_line(root: Path = ROOT) -> str:
+    """Each benchmark's compiled / host ratios in a sentence (the README's short form)."""
+    out = []
+    for path in sorted(root.glob("bench_*.json")):
+        b = json.loads(path.read_text())
+        rec = b["record"]
+        ratios = ", ".join(
+            f"{ENCODERS[e]} {v['ratio']:.2f}x ({v['compiled_steps_per_s']:,.0f} against "
+            f"{v['host_steps_per_s']:,.0f} env-steps/s)"
+            for e, v in b["encoders"].items()
+        )
+        out.append(
+            f"Compiled whole against stepped from the host, on {b['game']} (`{rec['command']}`, "
+            f"{rec['date'][:10]}, {tables.machine_id(rec['machine']['type'])}): {ratios}."
+        )
+    return " ".join(out)
+
+
+def markdown(root: Path = ROOT, speed: str = "tables") -> str:
+    """The returns table per budget, then the speed as tables (``speed="tables"``) or as
+    :func:`speed_line`'s sentence (``"line"``); "" when nothing has run."""
     found = cells(root)
     if not found:
         return ""
@@ -92,4 +111,5 @@ def markdown(root: Path = ROOT) -> str:
             )
             lines.append(f"| {game} | " + " | ".join(row) + f" | {published} |")
         lines.append("")
-    return "\n".join(lines + _speed(root)).strip() + "\n"
+    tail = _speed(root) if speed == "tables" else ["", speed_line(root)]
+    return "\n".join(lines + tail).strip() + "\n"

@@ -300,7 +300,7 @@ def peers_block() -> str:
 
 def native_agent() -> str:
     """The JAX-native agent's returns and speed (``results/native/``), or why there are none."""
-    return native.markdown().strip() or (
+    return native.markdown(speed="line").strip() or (
         "No run of `experiments/jax_native.py` is committed yet (`results/native/`)."
     )
 
