@@ -102,6 +102,26 @@ def test_wall_part_needs_its_throughput(tmp_path):
         peers.wall("sb3_our_cnn", "dtc", 1.0, 10, tmp_path, tmp_path / "runs")
 
 
+def test_a_failed_test_repeats_only_the_test(tmp_path, monkeypatch):
+    _part(tmp_path, "dtc", "sample_factory", "throughput", steps_per_s=10.0)
+    calls = []
+
+    def run(cmd, log):
+        calls.append(cmd[2])  # sf_peer.py's command: train or eval
+        if cmd[2] == "eval" and calls.count("eval") == 1:
+            raise peers.PeerError("eval exited 1")
+        return 5.0, {"steps": 42} if cmd[2] == "train" else {"returns": [1.0, 3.0]}
+
+    monkeypatch.setattr(peers, "_run", run)
+    args = ("sample_factory", "dtc", 1.0, 2, tmp_path, tmp_path / "runs")
+    with pytest.raises(peers.PeerError):
+        peers.wall(*args)
+    got = peers.wall(*args)
+    assert calls == ["train", "eval", "eval"]
+    assert got["steps"] == 42 and got["train_wall_s"] == 5.0 and not got["resumed"]
+    assert got["native_return"]["mean"] == 2.0
+
+
 def test_done_parts_are_skipped(tmp_path, monkeypatch, capsys):
     _part(tmp_path, "dtc", "ours_vrbfn", "throughput", steps_per_s=1.0)
     monkeypatch.setattr(peers, "run_part", lambda *a: pytest.fail("ran a finished part"))
@@ -158,9 +178,30 @@ def test_report_names_which_of_ours_each_ratio_uses(tmp_path):
     md = report.markdown(path)
     row = next(line for line in md.splitlines() if "Sample Factory" in line)
     assert "| 200 | 0.20x `vrbfn`, 0.50x `cnn` | no run | - |" in row
+    line = report.line(path)
+    assert "on hgs, ours at `vrbfn` 1,000 and `cnn` 400 agent steps/s" in line
+    assert "Sample Factory 0.20x `vrbfn`, 0.50x `cnn`." in line and "return" not in line
     old = tmp_path / "old.json"
     old.write_text(json.dumps({"ratio_sb3_to_ours": 2.4}))  # the layout before the parts
-    assert report.markdown(old) == ""
+    assert report.markdown(old) == "" and report.line(old) == ""
+
+
+def test_report_gives_the_return_ratio_once_both_walls_ran(tmp_path):
+    from experiments.reports import peers as report
+
+    for peer, sps, ret in (("ours_vrbfn", 1000.0, 10.0), ("sample_factory", 500.0, 15.0)):
+        _part(tmp_path, "dtc", peer, "throughput", machine="X [1]", steps_per_s=sps)
+        wall = {"native_return": {"mean": ret, "ci95": [ret - 1, ret + 1]}}
+        _part(tmp_path, "dtc", peer, "wall", machine="X [1]", steps=9, train_wall_s=60, **wall)
+    merged = peers.merge(tmp_path)
+    for parts in merged["tasks"]["dtc"].values():
+        for part in parts.values():
+            part["record"]["date"] = "2026-12-24T00:00:00"
+    path = tmp_path / "bench_peers.json"
+    path.write_text(json.dumps(merged))
+    line = report.line(path)
+    assert "Sample Factory 0.50x `vrbfn` (return at equal wall time: 1.50x `vrbfn`)" in line
+    assert "(`make bench-peers`; 2026-12-24; 1)" in line
 
 
 def test_cpu_busy_reads_proc_stat(tmp_path, monkeypatch):

@@ -19,7 +19,8 @@ Two parts for each (peer, task), each its own invocation with its own record, wr
   throughput times that time (our trainer anneals over ``--steps``, so a run cannot just be cut),
   then ``--episodes`` (100) greedy test episodes. Its run directory, under
   ``runs/bench_peers/<task>/<peer>/``, lets ours and Sample Factory resume after a stop; SB3 has
-  no checkpoints and starts again.
+  no checkpoints and starts again. Its ``trained.json`` keeps the training's figures before the
+  test episodes run, so a failed test repeats only the test.
 
 After each part the parts are merged into ``results/bench_peers.json``: every figure, and ratios
 to ours (Sample Factory against ``ours_vrbfn`` and ``ours_cnn``, SB3 against ``ours_cnn``) where
@@ -165,24 +166,43 @@ def wall(peer: str, task: str, minutes: float, episodes: int, results: Path, run
         raise PeerError(f"{task} {peer}: the wall part needs its throughput part first")
     steps = planned_steps(tp["steps_per_s"], minutes)
     workdir = runs / task / peer
-    resumed = workdir.exists()
     log = runs / "logs" / f"{task}-{peer}-wall.log"
-    train_wall, out = _run(train_command(peer, task, steps, workdir, episodes), log)
+    # The training's own figures, kept before its test episodes run, so that a failed test
+    # repeats only the test and never trains again (a second training would be a resumed one,
+    # whose wall no longer says what 30 minutes gave).
+    trained_path = workdir / "trained.json"
+    if trained_path.exists():
+        trained = json.loads(trained_path.read_text())
+    else:
+        resumed = workdir.exists()
+        train_wall, out = _run(train_command(peer, task, steps, workdir, episodes), log)
+        if peer.startswith("ours_"):
+            train_wall -= _ours_eval(workdir, task, peer)["wall_s"]  # it ran its test too
+        trained = {
+            "steps": out.get("steps") or _ours_steps(steps),
+            "train_wall_s": round(train_wall, 1),
+            "resumed": resumed,
+        }
+        workdir.mkdir(parents=True, exist_ok=True)
+        trained_path.write_text(json.dumps(trained))
     if peer.startswith("ours_"):
-        method = peer.removeprefix("ours_")
-        ev = json.loads((workdir / task / method / "seed0" / "eval.json").read_text())
-        train_wall -= ev["wall_s"]  # our command ran its test episodes too
-        result = score(summary=ev)
+        result = score(summary=_ours_eval(workdir, task, peer))
     else:
         _, ev = _run(eval_command(peer, task, episodes, workdir), log)
         result = score(returns=ev["returns"])
     return {
-        "steps": out.get("steps") or _ours_steps(steps),
+        "steps": trained["steps"],
         "planned_minutes": minutes,
-        "train_wall_s": round(train_wall, 1),
-        "resumed": resumed,
+        "train_wall_s": trained["train_wall_s"],
+        "resumed": trained["resumed"],
         "native_return": result,
     }
+
+
+def _ours_eval(workdir: Path, task: str, peer: str) -> dict:
+    """Our training command's ``eval.json`` (its greedy test episodes)."""
+    method = peer.removeprefix("ours_")
+    return json.loads((workdir / task / method / "seed0" / "eval.json").read_text())
 
 
 def _ratio(a: float, b: float) -> float | None:

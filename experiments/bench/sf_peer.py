@@ -37,6 +37,11 @@ TASKS = {
 FRAME_SKIP = 4
 WORKERS, ENVS_PER_WORKER = 2, 4  # 8 envs, as our trainer, on the machine's 2 cores
 EVAL_SEED_BASE = 1_000_000  # episode e of the test is reset with seed EVAL_SEED_BASE + e
+# Sample Factory 2.1.1 calls torch.load without weights_only, and torch >= 2.6 then refuses its
+# checkpoints once they hold a numpy scalar (its best reward, after the first real episodes):
+# load_checkpoint logs the refusal and returns None, so a resume silently starts from scratch and
+# the test finds no model. The checkpoints are the peer's own files, written by this bench.
+os.environ.setdefault("TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD", "1")
 
 DIFFERENCES = {
     "model": "its Doom model (conv encoder, GRU of 512, input and return normalisation), not "

@@ -15,6 +15,11 @@ from experiments.reports import tables
 
 PATH = Path(__file__).resolve().parents[2] / "results" / "bench_peers.json"
 OURS = {"ours_vrbfn": "`vrbfn`", "ours_cnn": "`cnn`"}
+SHORT = {
+    "sample_factory": "Sample Factory",
+    "sb3_our_cnn": "SB3 with the paper's CNN",
+    "sb3_cnn_policy": "SB3's `CnnPolicy`",
+}
 
 
 def _ratios(merged: dict, task: str, peer: str, key: str) -> str:
@@ -39,33 +44,77 @@ def _wall_cell(w: dict | None) -> str:
     )
 
 
+def _load(path: Path) -> dict | None:
+    """The merged parts, or None while ``bench_peers.json`` has none in this layout."""
+    if not path.exists():
+        return None
+    merged = json.loads(path.read_text())
+    return merged if "tasks" in merged else None
+
+
+def line(path: Path = PATH) -> str:
+    """The README's short form: per task, our steps/s, then each peer's ratios to ours (steps/s,
+    and the return at equal wall time once both have run), in sentences; "" when nothing ran."""
+    merged = _load(path)
+    if merged is None:
+        return ""
+    out = []
+    for task, peers in sorted(merged["tasks"].items()):
+        ours = [
+            f"{OURS[p]} {peers[p]['throughput']['steps_per_s']:,.0f}"
+            for p in OURS
+            if "throughput" in peers.get(p, {})
+        ]
+        theirs = []
+        for peer, name in SHORT.items():
+            tp, sc = (_ratios(merged, task, peer, k) for k in ("steps_per_s", "score"))
+            if tp == "-" and sc == "-":
+                continue
+            theirs.append(f"{name} {tp}" + ("" if sc == "-" else f" (return at equal wall time: {sc})"))
+        if ours or theirs:
+            head = f"on {task}, ours at {' and '.join(ours)} agent steps/s" if ours else f"on {task}"
+            out.append(head + ("; the peers as multiples of ours: " + "; ".join(theirs) if theirs else ""))
+    dates, types = _when(merged)
+    return (
+        f"Whole commands on the same 2 cores (`make bench-peers`; {dates}; {types}): "
+        + ". And ".join(out) + "."
+    )
+
+
+def _when(merged: dict) -> tuple[str, str]:
+    """The parts' dates and machine types, each joined for a sentence."""
+    types, dates = set(), set()
+    for peers in merged["tasks"].values():
+        for parts in peers.values():
+            for p in parts.values():
+                types.add(tables.machine_id(p["record"]["machine"]["type"]))
+                dates.add(p["record"]["date"][:10])
+    return ", ".join(sorted(dates)), ", ".join(sorted(types))
+
+
 def markdown(path: Path = PATH) -> str:
     """The table, or ``""`` while ``bench_peers.json`` has no part in this layout."""
-    if not path.exists():
+    merged = _load(path)
+    if merged is None:
         return ""
-    merged = json.loads(path.read_text())
-    if "tasks" not in merged:
-        return ""
-    rows, types, dates = [], set(), set()
+    rows = []
     for task, peers in sorted(merged["tasks"].items()):
         for peer in merged["peers"]:
             parts = peers.get(peer)
             if not parts:
                 continue
             tp = parts.get("throughput")
-            for p in parts.values():
-                types.add(tables.machine_id(p["record"]["machine"]["type"]))
-                dates.add(p["record"]["date"][:10])
             sps = f"{tp['steps_per_s']:,.0f}" if tp else "no run"
             rows.append(
                 f"| {task} | {merged['peers'][peer]} | {sps} | "
                 f"{_ratios(merged, task, peer, 'steps_per_s')} | "
                 f"{_wall_cell(parts.get('wall'))} | {_ratios(merged, task, peer, 'score')} |"
             )
+    dates, types = _when(merged)
     return "\n".join(
         [
             "Whole commands on the same 2 cores, one at a time (`make bench-peers`; "
-            f"{', '.join(sorted(dates))}; {', '.join(sorted(types))}). Throughput: agent steps "
+            f"{dates}; {types}). Throughput: agent steps "
             "per second over a 200,000-step training command, start-up included. Equal wall "
             "time: each trains for the steps its throughput gives in 30 min, then 100 greedy "
             "test episodes, their mean native return and its normal 95 % interval. Ratios: the "

@@ -294,8 +294,12 @@ def _train_line(bt: dict) -> str:
 
 
 def peers_block() -> str:
-    """Our trainer beside Sample Factory and SB3 (``results/bench_peers.json``), or why not."""
-    return peers.markdown().strip() or "No run of `make bench-peers` is committed yet."
+    """Our trainer beside Sample Factory and SB3 (``results/bench_peers.json``) in sentences,
+    the table left to ``results/peers.md``; or why there is none."""
+    text = peers.line()
+    if not text:
+        return "No run of `make bench-peers` is committed yet."
+    return f"{text} Each part's figures: [`results/peers.md`](results/peers.md)."
 
 
 def native_agent() -> str:
