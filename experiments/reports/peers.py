@@ -52,6 +52,25 @@ def _load(path: Path) -> dict | None:
     return merged if "tasks" in merged else None
 
 
+def _when(merged: dict) -> tuple[str, str]:
+    """The parts' dates and machine types, each joined for a sentence."""
+    types, dates = set(), set()
+    for peers in merged["tasks"].values():
+        for parts in peers.values():
+            for p in parts.values():
+                types.add(tables.machine_id(p["record"]["machine"]["type"]))
+                dates.add(p["record"]["date"][:10])
+    return ", ".join(sorted(dates)), ", ".join(sorted(types))
+
+
+def _peer_clause(merged: dict, task: str, peer: str) -> str:
+    """``"Sample Factory 0.35x `vrbfn`, 0.91x `cnn`"`` (and its return ratios), or ``""``."""
+    tp, sc = (_ratios(merged, task, peer, k) for k in ("steps_per_s", "score"))
+    if tp == "-" and sc == "-":
+        return ""
+    return f"{SHORT[peer]} {tp}" + ("" if sc == "-" else f" (return at equal wall time: {sc})")
+
+
 def line(path: Path = PATH) -> str:
     """The README's short form: per task, our steps/s, then each peer's ratios to ours (steps/s,
     and the return at equal wall time once both have run), in sentences; "" when nothing ran."""
@@ -65,31 +84,18 @@ def line(path: Path = PATH) -> str:
             for p in OURS
             if "throughput" in peers.get(p, {})
         ]
-        theirs = []
-        for peer, name in SHORT.items():
-            tp, sc = (_ratios(merged, task, peer, k) for k in ("steps_per_s", "score"))
-            if tp == "-" and sc == "-":
-                continue
-            theirs.append(f"{name} {tp}" + ("" if sc == "-" else f" (return at equal wall time: {sc})"))
+        theirs = [c for peer in SHORT if (c := _peer_clause(merged, task, peer))]
+        text = f"on {task}" + (f", ours at {' and '.join(ours)} agent steps/s" if ours else "")
+        if theirs:
+            text += "; the peers as multiples of ours: " + "; ".join(theirs)
         if ours or theirs:
-            head = f"on {task}, ours at {' and '.join(ours)} agent steps/s" if ours else f"on {task}"
-            out.append(head + ("; the peers as multiples of ours: " + "; ".join(theirs) if theirs else ""))
+            out.append(text)
     dates, types = _when(merged)
     return (
         f"Whole commands on the same 2 cores (`make bench-peers`; {dates}; {types}): "
-        + ". And ".join(out) + "."
+        + ". And ".join(out)
+        + "."
     )
-
-
-def _when(merged: dict) -> tuple[str, str]:
-    """The parts' dates and machine types, each joined for a sentence."""
-    types, dates = set(), set()
-    for peers in merged["tasks"].values():
-        for parts in peers.values():
-            for p in parts.values():
-                types.add(tables.machine_id(p["record"]["machine"]["type"]))
-                dates.add(p["record"]["date"][:10])
-    return ", ".join(sorted(dates)), ", ".join(sorted(types))
 
 
 def markdown(path: Path = PATH) -> str:
