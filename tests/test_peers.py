@@ -110,7 +110,7 @@ def test_a_failed_test_repeats_only_the_test(tmp_path, monkeypatch):
         calls.append(cmd[2])  # sf_peer.py's command: train or eval
         if cmd[2] == "eval" and calls.count("eval") == 1:
             raise peers.PeerError("eval exited 1")
-        return 5.0, {"steps": 42} if cmd[2] == "train" else {"returns": [1.0, 3.0]}
+        return 60.0, {"steps": 42} if cmd[2] == "train" else {"returns": [1.0, 3.0]}
 
     monkeypatch.setattr(peers, "_run", run)
     args = ("sample_factory", "dtc", 1.0, 2, tmp_path, tmp_path / "runs")
@@ -118,8 +118,43 @@ def test_a_failed_test_repeats_only_the_test(tmp_path, monkeypatch):
         peers.wall(*args)
     got = peers.wall(*args)
     assert calls == ["train", "eval", "eval"]
-    assert got["steps"] == 42 and got["train_wall_s"] == 5.0 and not got["resumed"]
+    assert got["steps"] == 42 and got["train_wall_s"] == 60.0 and not got["resumed"]
     assert got["native_return"]["mean"] == 2.0
+    assert got["planned_from"] == "throughput" and got["first_plan"] is None
+
+
+@pytest.mark.parametrize("first_wall, replanned", [(50.0, False), (70.0, False), (30.0, True)])
+def test_a_training_off_its_minutes_is_planned_again(first_wall, replanned, tmp_path, monkeypatch):
+    """A 1-minute part at 100 steps/s plans 6,000 steps; a training 50 % off (30 s) trains again
+    for what its own speed (200 steps/s) gives in a minute, in a directory of its own; within
+    20 % (50 or 70 s) it stands."""
+    _part(tmp_path, "hgs", "sb3_our_cnn", "throughput", steps_per_s=100.0)
+    trains, evals = [], []
+
+    def run(cmd, log):
+        if cmd[3] == "train":
+            steps, out = int(cmd[cmd.index("--steps") + 1]), cmd[cmd.index("--out") + 1]
+            trains.append((steps, out))
+            return (first_wall if len(trains) == 1 else 55.0), {"steps": steps}
+        evals.append(cmd[cmd.index("--out") + 1])
+        return 1.0, {"returns": [1.0, 3.0]}
+
+    monkeypatch.setattr(peers, "_run", run)
+    got = peers.wall("sb3_our_cnn", "hgs", 1.0, 1, tmp_path, tmp_path / "runs")
+    runs = tmp_path / "runs" / "hgs"
+    if not replanned:
+        assert trains == [(6000, str(runs / "sb3_our_cnn" / "model.zip"))]
+        assert got["first_plan"] is None and got["train_wall_s"] == first_wall
+        return
+    again = str(runs / "sb3_our_cnn-replanned" / "model.zip")
+    assert trains == [(6000, str(runs / "sb3_our_cnn" / "model.zip")), (12000, again)]
+    assert evals == [again]  # the second plan's model is the one tested
+    assert got["first_plan"] == {"steps": 6000, "train_wall_s": 30.0, "resumed": False}
+    assert got["steps"] == 12000 and got["train_wall_s"] == 55.0
+    assert got["planned_from"] == "its first training's speed"
+    trains.clear()
+    assert peers.wall("sb3_our_cnn", "hgs", 1.0, 1, tmp_path, tmp_path / "runs") == got
+    assert trains == []  # both trainings kept: a repeat only tests again
 
 
 def test_done_parts_are_skipped(tmp_path, monkeypatch, capsys):
@@ -138,6 +173,7 @@ def test_done_parts_are_skipped(tmp_path, monkeypatch, capsys):
         (["--peers", "cleanrl"], "unknown peer 'cleanrl'; allowed: ours_vrbfn"),
         (["--tasks", "mwh"], "unknown task 'mwh'; allowed: dtc, hgs"),
         (["--minutes", "0"], "must be > 0"),
+        (["--tolerance", "-0.1"], "--tolerance must be > 0"),
     ],
 )
 def test_bad_input_is_one_line(argv, says, capsys):
@@ -152,7 +188,10 @@ def test_bad_input_is_one_line(argv, says, capsys):
 def test_ours_end_to_end(tmp_path):
     """Both parts of one peer through the real commands: a tiny throughput, then a wall part
     whose step count comes from it, its test episodes and the merged file."""
+    # A 1024-step run's wall is mostly start-up, so a plan from its own speed would be noise:
+    # the second plan is the fake commands' test above.
     args = ["--tasks", "dtc", "--peers", "ours_vrbfn", "--steps", "1024", "--minutes", "0.4"]
+    args += ["--tolerance", "100"]
     args += ["--episodes", "2", "--results", str(tmp_path), "--runs", str(tmp_path / "runs")]
     assert peers.main(args) == 0
     tp = json.loads((tmp_path / "peers" / "dtc" / "ours_vrbfn-throughput.json").read_text())
@@ -212,3 +251,16 @@ def test_cpu_busy_reads_proc_stat(tmp_path, monkeypatch):
     stat.write_text(next(lines))
     assert peers.cpu_busy(0.0, stat) == pytest.approx(200 / 300, abs=1e-3)  # 200 of 300 ticks
     assert peers.cpu_busy(0.0, tmp_path / "none") is None
+
+
+def test_report_says_how_a_wall_part_was_planned():
+    from experiments.reports import peers as report
+
+    ret = {"mean": 5.0, "ci95": [4.0, 6.0]}
+    base = {"native_return": ret, "steps": 2400, "planned_minutes": 30.0}
+    assert report._wall_cell({**base, "train_wall_s": 1800.0}).endswith("in 30 min")
+    first = {"steps": 1200, "train_wall_s": 900.0, "resumed": False}
+    cell = report._wall_cell({**base, "train_wall_s": 1750.0, "first_plan": first})
+    assert "(planned from its own speed: the throughput's plan, 1,200 steps, took 15 min)" in cell
+    old = report._wall_cell({**base, "train_wall_s": 1000.0})  # before the second plan existed
+    assert old.endswith("in 17 min (over 20 % off the planned 30 min)")

@@ -17,10 +17,15 @@ Two parts for each (peer, task), each its own invocation with its own record, wr
   command's wall time (imports, compilation, env start-up, training; no evaluation);
 - ``wall``: training for the same wall time (``--minutes``, 30), each peer's step count its
   throughput times that time (our trainer anneals over ``--steps``, so a run cannot just be cut),
-  then ``--episodes`` (100) greedy test episodes. Its run directory, under
-  ``runs/bench_peers/<task>/<peer>/``, lets ours and Sample Factory resume after a stop; SB3 has
-  no checkpoints and starts again. Its ``trained.json`` keeps the training's figures before the
-  test episodes run, so a failed test repeats only the test.
+  then ``--episodes`` (100) greedy test episodes. A peer's speed over a long run is not its
+  speed over the throughput command (start-up weighs less; hgs's episodes grow longer as it
+  learns, so fewer resets), so a training whose wall misses the minutes by more than
+  ``--tolerance`` (20 %) is planned once more, from its own steps over its own wall, and trained
+  again from scratch; the part keeps the first plan's figures beside the second's. Its run
+  directory, under ``runs/bench_peers/<task>/<peer>/`` (the second plan's, ``<peer>-replanned/``),
+  lets ours and Sample Factory resume after a stop; SB3 has no checkpoints and starts again. Its
+  ``trained.json`` keeps the training's figures before the test episodes run, so a failed test
+  repeats only the test.
 
 After each part the parts are merged into ``results/bench_peers.json``: every figure, and ratios
 to ours (Sample Factory against ``ours_vrbfn`` and ``ours_cnn``, SB3 against ``ours_cnn``) where
@@ -51,6 +56,7 @@ RESULTS = ROOT / "results"
 SF_PYTHON = ROOT / ".venv-sf" / "bin" / "python"
 TASKS = ("dtc", "hgs")
 PARTS = ("throughput", "wall")
+TOLERANCE = 0.2  # how far a wall part's training may miss its minutes, as a share
 
 
 class Peer(NamedTuple):
@@ -160,31 +166,57 @@ def throughput(peer: str, task: str, steps: int, runs: Path) -> dict:
     return {"steps": done, "command_wall_s": round(wall, 1), "steps_per_s": round(done / wall, 1)}
 
 
-def wall(peer: str, task: str, minutes: float, episodes: int, results: Path, runs: Path) -> dict:
+def _train(peer: str, task: str, steps: int, workdir: Path, episodes: int, log: Path) -> dict:
+    """Trains ``peer`` for ``steps`` in ``workdir``: ``{"steps", "train_wall_s", "resumed"}``,
+    or the figures of the training already there."""
+    # Kept before the test episodes run, so that a failed test repeats only the test and never
+    # trains again (a second training would be a resumed one, whose wall no longer says what
+    # the minutes gave).
+    trained_path = workdir / "trained.json"
+    if trained_path.exists():
+        return json.loads(trained_path.read_text())
+    resumed = workdir.exists()
+    train_wall, out = _run(train_command(peer, task, steps, workdir, episodes), log)
+    if peer.startswith("ours_"):
+        train_wall -= _ours_eval(workdir, task, peer)["wall_s"]  # it ran its test too
+    trained = {
+        "steps": out.get("steps") or _ours_steps(steps),
+        "train_wall_s": round(train_wall, 1),
+        "resumed": resumed,
+    }
+    workdir.mkdir(parents=True, exist_ok=True)
+    trained_path.write_text(json.dumps(trained))
+    return trained
+
+
+def off_plan(train_wall_s: float, minutes: float, tolerance: float) -> bool:
+    """Whether a training's wall missed ``minutes`` by more than ``tolerance`` (a share)."""
+    return abs(train_wall_s / (minutes * 60) - 1) > tolerance
+
+
+def wall(
+    peer: str,
+    task: str,
+    minutes: float,
+    episodes: int,
+    results: Path,
+    runs: Path,
+    tolerance: float = TOLERANCE,
+) -> dict:
     tp = read_part(results, task, peer, "throughput")
     if tp is None:
         raise PeerError(f"{task} {peer}: the wall part needs its throughput part first")
-    steps = planned_steps(tp["steps_per_s"], minutes)
-    workdir = runs / task / peer
     log = runs / "logs" / f"{task}-{peer}-wall.log"
-    # The training's own figures, kept before its test episodes run, so that a failed test
-    # repeats only the test and never trains again (a second training would be a resumed one,
-    # whose wall no longer says what 30 minutes gave).
-    trained_path = workdir / "trained.json"
-    if trained_path.exists():
-        trained = json.loads(trained_path.read_text())
-    else:
-        resumed = workdir.exists()
-        train_wall, out = _run(train_command(peer, task, steps, workdir, episodes), log)
-        if peer.startswith("ours_"):
-            train_wall -= _ours_eval(workdir, task, peer)["wall_s"]  # it ran its test too
-        trained = {
-            "steps": out.get("steps") or _ours_steps(steps),
-            "train_wall_s": round(train_wall, 1),
-            "resumed": resumed,
-        }
-        workdir.mkdir(parents=True, exist_ok=True)
-        trained_path.write_text(json.dumps(trained))
+    workdir = runs / task / peer
+    trained = _train(peer, task, planned_steps(tp["steps_per_s"], minutes), workdir, episodes, log)
+    first = None
+    if off_plan(trained["train_wall_s"], minutes, tolerance):
+        first = dict(trained)
+        if peer.startswith("ours_"):  # ours ran its test episodes too: what the first plan gave
+            first["native_return"] = score(summary=_ours_eval(workdir, task, peer))
+        own_speed = trained["steps"] / trained["train_wall_s"]
+        workdir = runs / task / f"{peer}-replanned"
+        trained = _train(peer, task, planned_steps(own_speed, minutes), workdir, episodes, log)
     if peer.startswith("ours_"):
         result = score(summary=_ours_eval(workdir, task, peer))
     else:
@@ -193,6 +225,9 @@ def wall(peer: str, task: str, minutes: float, episodes: int, results: Path, run
     return {
         "steps": trained["steps"],
         "planned_minutes": minutes,
+        "tolerance": tolerance,
+        "planned_from": "throughput" if first is None else "its first training's speed",
+        "first_plan": first,
         "train_wall_s": trained["train_wall_s"],
         "resumed": trained["resumed"],
         "native_return": result,
@@ -275,13 +310,15 @@ def cpu_busy(seconds: float = 2.0, stat: Path = Path("/proc/stat")) -> float | N
 def run_part(peer: str, task: str, part: str, args) -> Path:
     cmd = ["python", "-m", "experiments.bench.peers", "--tasks", task, "--peers", peer,
            "--parts", part, "--steps", str(args.steps), "--minutes", str(args.minutes),
-           "--episodes", str(args.episodes)]  # fmt: skip
+           "--tolerance", str(args.tolerance), "--episodes", str(args.episodes)]  # fmt: skip
     stamp = dataclasses.replace(record.begin(), python=shlex.join(cmd))
     busy = cpu_busy()
     if part == "throughput":
         figures = throughput(peer, task, args.steps, args.runs)
     else:
-        figures = wall(peer, task, args.minutes, args.episodes, args.results, args.runs)
+        figures = wall(
+            peer, task, args.minutes, args.episodes, args.results, args.runs, args.tolerance
+        )
     figures = {"peer": peer, "task": task, "part": part, "cpu_busy_at_start": busy, **figures}
     path = part_path(args.results, task, peer, part)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -295,6 +332,8 @@ def main(argv=None) -> int:
     ap.add_argument("--parts", nargs="+", default=list(PARTS))
     ap.add_argument("--steps", type=int, default=200_000, help="throughput: training steps")
     ap.add_argument("--minutes", type=float, default=30.0, help="wall: training minutes")
+    ap.add_argument("--tolerance", type=float, default=TOLERANCE,
+                    help="wall: plan again if training misses --minutes by this share")  # fmt: skip
     ap.add_argument("--episodes", type=int, default=100, help="wall: test episodes")
     ap.add_argument("--redo", action="store_true", help="run parts already written again")
     ap.add_argument("--results", type=Path, default=RESULTS, help="where the parts go")
@@ -307,8 +346,8 @@ def main(argv=None) -> int:
         bad = [g for g in given if g not in allowed]
         if bad:
             ap.error(f"unknown {name} {bad[0]!r}; allowed: {', '.join(allowed)}")
-    if args.steps <= 0 or args.minutes <= 0 or args.episodes <= 0:
-        ap.error("--steps, --minutes and --episodes must be > 0")
+    if min(args.steps, args.minutes, args.episodes, args.tolerance) <= 0:
+        ap.error("--steps, --minutes, --episodes and --tolerance must be > 0")
     if "sample_factory" in args.peers and not SF_PYTHON.exists():
         ap.error(f"Sample Factory's venv {SF_PYTHON.parent.parent} is missing: make bench-peers")
     record.invoked("experiments.bench.peers", sys.argv[1:] if argv is None else argv)

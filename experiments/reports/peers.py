@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from experiments.bench import peers as bench_peers
 from experiments.reports import tables
 
 PATH = Path(__file__).resolve().parents[2] / "results" / "bench_peers.json"
@@ -34,14 +35,26 @@ def _ratios(merged: dict, task: str, peer: str, key: str) -> str:
 
 
 def _wall_cell(w: dict | None) -> str:
+    """The return, its interval, the steps and the training's minutes; how the steps were
+    planned where the throughput's plan missed, or that it missed where none replaced it."""
     if w is None:
         return "no run"
     s = w["native_return"]
     low, high = (tables._num(v) for v in s["ci95"])
-    return (
+    cell = (
         f"**{tables._num(s['mean'])}** [{low}, {high}] after {w['steps']:,} steps in "
         f"{w['train_wall_s'] / 60:.0f} min"
     )
+    tolerance = w.get("tolerance", bench_peers.TOLERANCE)
+    if first := w.get("first_plan"):
+        return cell + (
+            f" (planned from its own speed: the throughput's plan, {first['steps']:,} steps, "
+            f"took {first['train_wall_s'] / 60:.0f} min)"
+        )
+    minutes = w["planned_minutes"]
+    if bench_peers.off_plan(w["train_wall_s"], minutes, tolerance):
+        return cell + f" (over {tolerance * 100:.0f} % off the planned {minutes:.0f} min)"
+    return cell
 
 
 def _load(path: Path) -> dict | None:
@@ -122,8 +135,11 @@ def markdown(path: Path = PATH) -> str:
             "Whole commands on the same 2 cores, one at a time (`make bench-peers`; "
             f"{dates}; {types}). Throughput: agent steps "
             "per second over a 200,000-step training command, start-up included. Equal wall "
-            "time: each trains for the steps its throughput gives in 30 min, then 100 greedy "
-            "test episodes, their mean native return and its normal 95 % interval. Ratios: the "
+            "time: each trains for the steps its throughput gives in 30 min (planned once more, "
+            f"from its own speed, where that training missed 30 min by over "
+            f"{bench_peers.TOLERANCE * 100:.0f} %), then 100 "
+            "greedy test episodes, their mean native return and its normal 95 % interval. "
+            "Ratios: the "
             "peer's figure over ours, on one machine type.",
             "",
             "| task | peer | steps/s | against ours | return at equal wall time | against ours |",
