@@ -264,3 +264,9 @@ def test_report_says_how_a_wall_part_was_planned():
     assert "(planned from its own speed: the throughput's plan, 1,200 steps, took 15 min)" in cell
     old = report._wall_cell({**base, "train_wall_s": 1000.0})  # before the second plan existed
     assert old.endswith("in 17 min (over 20 % off the planned 30 min)")
+
+
+def test_cpu_probe_is_the_best_of_its_repeats(monkeypatch):
+    clock = iter([0.0, 3.0, 10.0, 12.0, 20.0, 25.0])  # the repeats take 3, 2 and 5 s
+    monkeypatch.setattr(peers.time, "perf_counter", lambda: next(clock))
+    assert peers.cpu_probe(10, repeats=3) == 2.0

@@ -307,19 +307,38 @@ def cpu_busy(seconds: float = 2.0, stat: Path = Path("/proc/stat")) -> float | N
     return round(1 - (idle1 - idle0) / spent, 3) if spent > 0 else None
 
 
+def cpu_probe(n: int = 2_000_000, repeats: int = 3) -> float:
+    """Seconds a fixed one-core workload takes now, the best of ``repeats``. The same machine
+    type is not always as fast (a shared host: hgs's same seed stepped 35 % slower an hour
+    later), so each part times it at its start and end, beside :func:`cpu_busy`."""
+    best = math.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        sum(i * i for i in range(n))
+        best = min(best, time.perf_counter() - t0)
+    return round(best, 4)
+
+
 def run_part(peer: str, task: str, part: str, args) -> Path:
     cmd = ["python", "-m", "experiments.bench.peers", "--tasks", task, "--peers", peer,
            "--parts", part, "--steps", str(args.steps), "--minutes", str(args.minutes),
            "--tolerance", str(args.tolerance), "--episodes", str(args.episodes)]  # fmt: skip
     stamp = dataclasses.replace(record.begin(), python=shlex.join(cmd))
-    busy = cpu_busy()
+    busy, probe = cpu_busy(), cpu_probe()
     if part == "throughput":
         figures = throughput(peer, task, args.steps, args.runs)
     else:
         figures = wall(
             peer, task, args.minutes, args.episodes, args.results, args.runs, args.tolerance
         )
-    figures = {"peer": peer, "task": task, "part": part, "cpu_busy_at_start": busy, **figures}
+    figures = {
+        "peer": peer,
+        "task": task,
+        "part": part,
+        "cpu_busy_at_start": busy,
+        "cpu_probe_s": {"start": probe, "end": cpu_probe()},
+        **figures,
+    }
     path = part_path(args.results, task, peer, part)
     path.parent.mkdir(parents=True, exist_ok=True)
     return record.write_json(path, figures, stamp)
