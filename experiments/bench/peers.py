@@ -308,9 +308,9 @@ def cpu_busy(seconds: float = 2.0, stat: Path = Path("/proc/stat")) -> float | N
 
 
 def cpu_probe(n: int = 2_000_000, repeats: int = 3) -> float:
-    """Seconds a fixed one-core workload takes now, the best of ``repeats``. The same machine
-    type is not always as fast (a shared host: hgs's same seed stepped 35 % slower an hour
-    later), so each part times it at its start and end, beside :func:`cpu_busy`."""
+    """Seconds a fixed one-core workload takes now, the best of ``repeats``. One machine is not
+    always as fast (a shared host can slow it with no busy share of its own to show), so each
+    part times this at its start and end, beside :func:`cpu_busy`."""
     best = math.inf
     for _ in range(repeats):
         t0 = time.perf_counter()
