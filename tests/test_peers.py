@@ -262,6 +262,9 @@ def test_report_says_how_a_wall_part_was_planned():
     first = {"steps": 1200, "train_wall_s": 900.0, "resumed": False}
     cell = report._wall_cell({**base, "train_wall_s": 1750.0, "first_plan": first})
     assert "(planned from its own speed: the throughput's plan, 1,200 steps, took 15 min)" in cell
+    first["native_return"] = ret  # ours: its first plan's test episodes too
+    cell = report._wall_cell({**base, "train_wall_s": 2300.0, "first_plan": first})
+    assert cell.endswith("took 15 min and scored 5; still over 20 % off the planned 30 min)")
     old = report._wall_cell({**base, "train_wall_s": 1000.0})  # before the second plan existed
     assert old.endswith("in 17 min (over 20 % off the planned 30 min)")
 

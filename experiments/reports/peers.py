@@ -45,16 +45,21 @@ def _wall_cell(w: dict | None) -> str:
         f"**{tables._num(s['mean'])}** [{low}, {high}] after {w['steps']:,} steps in "
         f"{w['train_wall_s'] / 60:.0f} min"
     )
-    tolerance = w.get("tolerance", bench_peers.TOLERANCE)
+    tolerance, minutes = w.get("tolerance", bench_peers.TOLERANCE), w["planned_minutes"]
+    off = bench_peers.off_plan(w["train_wall_s"], minutes, tolerance)
+    missed = f"over {tolerance * 100:.0f} % off the planned {minutes:.0f} min"
     if first := w.get("first_plan"):
+        gave = (
+            f" and scored {tables._num(first['native_return']['mean'])}"
+            if "native_return" in first
+            else ""
+        )
         return cell + (
             f" (planned from its own speed: the throughput's plan, {first['steps']:,} steps, "
-            f"took {first['train_wall_s'] / 60:.0f} min)"
+            f"took {first['train_wall_s'] / 60:.0f} min{gave}"
+            + (f"; still {missed})" if off else ")")
         )
-    minutes = w["planned_minutes"]
-    if bench_peers.off_plan(w["train_wall_s"], minutes, tolerance):
-        return cell + f" (over {tolerance * 100:.0f} % off the planned {minutes:.0f} min)"
-    return cell
+    return cell + (f" ({missed})" if off else "")
 
 
 def _load(path: Path) -> dict | None:
