@@ -159,11 +159,12 @@ def run_cli(args, tmp, env_extra=None, new_session=False):
         return subprocess.CompletedProcess(proc.args, proc.returncode, out.read(), err.read())
 
 
-def exits_2_with_one_line(args: list[str], match: str, capsys) -> None:
-    """``experiments.train`` refuses ``args`` with exit status 2 and one line holding ``match``."""
+def exits_2_with_one_line(args: list[str], match: str, capsys, main=None) -> None:
+    """``experiments.train`` (or another entry point's ``main``) refuses ``args`` with exit
+    status 2 and one line holding ``match``."""
     from experiments import train as cli
 
-    assert cli.main(args) == 2
+    assert (main or cli.main)(args) == 2
     err = capsys.readouterr().err
     assert match in err
     assert len(err.strip().splitlines()) == 1, err

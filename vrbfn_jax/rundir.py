@@ -49,6 +49,13 @@ CSV_FIELDS = (
 TIMING_FIELDS = ("steps_per_s", "time_sim_s", "time_act_s", "time_learn_s")
 
 
+# ``<results>/retrained/<type>/<env>/<method>/seed<k>/``: a committed cell whose agent was not
+# kept, trained again on another machine type for its studies (``experiments.tools.retrain``).
+# Another run than the cell's: only studies read it, one level below where cells are found.
+RETRAINED = "retrained"
+RETRAINED_RECORD = "retrained.json"  # in a run trained again: how, and whether it repeats the cell
+
+
 def run_path(cfg: C.TrainConfig) -> Path:
     """``<runs>/<env>/<method>[-<label>]/seed<k>/``."""
     method = f"{cfg.method}-{cfg.label}" if cfg.label else cfg.method

@@ -173,13 +173,19 @@ def noise_curves(runs: list[tables.Run], path: Path) -> Path | None:
                     np.mean([s["curves"][kind][i]["eval"]["native_return"]["mean"] for s in recs])
                     for i in range(len(levels))
                 ]
-                label = f"{tables.row_label(m)} ({len(recs)})"
+                stood = tables.STAND_IN * any("stand_in" in s for s in recs)
+                label = f"{tables.row_label(m)} ({len(recs)}{stood})"
                 ax.plot(levels, means, marker="o", label=label, **style(m, taken))
             ax.set_title(f"{env}: {kind.replace('_', '-')}")
             ax.set_xlabel("sigma" if kind == "gaussian" else "share of pixels")
             ax.set_ylabel("test native return")
             ax.grid(alpha=0.3)
             ax.legend(fontsize=7)
+    if any("stand_in" in s for _, s in studied):
+        fig.suptitle(
+            f"(n): seeds; {tables.STAND_IN}: a study of a run trained again in the cell's place",
+            fontsize=8,
+        )
     return _save(fig, path)
 
 

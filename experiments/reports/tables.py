@@ -601,27 +601,61 @@ PAPER_T5 = {  # vrbfn: % inactive (mean, std over 5 seeds) and the reward withou
 STUDY_METHODS = ("vrbfn", "resnet", "cnn", "cnn_auto", "cnn_rdm", "auto")
 
 
+# A run trained again in a cell's place (``rundir.RETRAINED``) is another run: no table of
+# scores reads it (``find_runs`` globs one level up), but a study of it stands in for the cell's
+# own, marked, where the study carries its own clean score beside the perturbed one (resize:
+# 160 x 120; noise: level 0), so that no figure mixes the two runs.
+STANDS_IN = ("resize", "noise")
+STAND_IN = "‡"
+
+
 def study_of(run: Run, name: str) -> dict | None:
+    """The cell's ``study_<name>.json``, else (``STANDS_IN``) that of the run trained again in
+    its place, with ``stand_in``: that run's folder under the cell's root."""
     f = run.path / f"study_{name}.json"
-    return json.loads(f.read_text()) if f.exists() else None
+    if f.exists():
+        return json.loads(f.read_text())
+    if name not in STANDS_IN:
+        return None
+    from vrbfn_jax.rundir import RETRAINED
+
+    root = run.path.parents[2]
+    pattern = f"{RETRAINED}/*/{run.env}/{run.path.parent.name}/{run.path.name}/{f.name}"
+    for other in sorted(root.glob(pattern)):
+        stand_in = other.parent.relative_to(root).as_posix()
+        return {**json.loads(other.read_text()), "stand_in": stand_in}
+    return None
 
 
 def rests_on_backfill(run: Run, study: dict | None = None) -> bool:
-    """Whether a figure from ``run`` (and its ``study``) rests on a record filled in afterwards."""
-    return run.backfilled or bool((study or {}).get("record", {}).get("filled_in_afterwards"))
+    """Whether a figure from ``run`` (and its ``study``) rests on a record filled in afterwards
+    (a stand-in's study rests on its own run, not on the cell's)."""
+    study = study or {}
+    own = run.backfilled and "stand_in" not in study
+    return own or bool(study.get("record", {}).get("filled_in_afterwards"))
 
 
-def _mark(text: str, n: int) -> str:
-    return f"{text} {BACKFILLED}" if n else text
+def _mark(text: str, n: int, stood_in: int = 0) -> str:
+    marks = BACKFILLED * bool(n) + STAND_IN * bool(stood_in)
+    return f"{text} {marks}" if marks else text
 
 
-def _study_note(marked: int) -> tuple[str, ...]:
-    if not marked:
-        return ()
-    return (
-        f"{BACKFILLED}: a cell resting on {marked} run or study record(s) filled in afterwards "
-        "(`filled_in_afterwards`: no wall time or dirty flag; `results/README.md`).",
-    )
+def _study_note(marked: int, stood_in: int = 0) -> tuple[str, ...]:
+    notes = []
+    if marked:
+        notes.append(
+            f"{BACKFILLED}: a cell resting on {marked} run or study record(s) filled in "
+            "afterwards (`filled_in_afterwards`: no wall time or dirty flag; `results/README.md`)."
+        )
+    if stood_in:
+        notes.append(
+            f"{STAND_IN}: {stood_in} stud{'y' if stood_in == 1 else 'ies'} in the cells so marked "
+            "of a run trained again in the cell's place, on another machine type, where the "
+            "cell's agent was not kept (`retrained/<type>/<env>/<method>/seed<k>/`, "
+            "`experiments.tools.retrain`): another run than the cell's, so its own clean score "
+            "stands beside its perturbed one."
+        )
+    return tuple(notes)
 
 
 def _pool_evals(evals: list[dict], statistic: str) -> dict | None:
@@ -634,7 +668,7 @@ def table3(runs: list[Run], policy: str = "greedy", steps: int | None = 1_000_00
     """The paper's Table 3: frames rendered at 320 x 240, and the distances on paired states."""
     studied = [r for r in _budget(runs, steps) if study_of(r, "resize")]
     rows = rows_of(studied, ENVS_T1, STUDY_METHODS)
-    cells, text, marked = {}, {}, 0
+    cells, text, marked, stood_in = {}, {}, 0, 0
     for m in rows:
         cells[m], text[m] = {}, {}
         for e in ENVS_T1:
@@ -643,7 +677,9 @@ def table3(runs: list[Run], policy: str = "greedy", steps: int | None = 1_000_00
             ]
             recs = [s for _, s in pairs]
             back = sum(rests_on_backfill(r, s) for r, s in pairs)
+            stood = sum("stand_in" in s for s in recs)
             marked += back
+            stood_in += stood
             c = _pool_evals([s["evals"]["320x240"] for s in recs], "native_return")
             if c is not None:
                 c["image_mse"] = sum(s["image_mse"] for s in recs) / len(recs)
@@ -651,6 +687,7 @@ def table3(runs: list[Run], policy: str = "greedy", steps: int | None = 1_000_00
                 at = _pool_evals([s["evals"]["160x120"] for s in recs], "native_return")
                 c["trained_resolution_mean"] = at["mean"]
                 c["backfilled"] = back
+                c["stand_ins"] = [s["stand_in"] for s in recs if "stand_in" in s]
             cells[m][e] = c
             text[m][e] = (
                 "no study"
@@ -660,6 +697,7 @@ def table3(runs: list[Run], policy: str = "greedy", steps: int | None = 1_000_00
                     f"{_num(c['trained_resolution_mean'])}; MSE image {c['image_mse']:.3g}, "
                     f"features {c['feature_mse']:.3g}",
                     back,
+                    stood,
                 )
             )
     paper = {m: dict(PAPER_T3.get(m, {})) for m in rows}
@@ -668,7 +706,7 @@ def table3(runs: list[Run], policy: str = "greedy", steps: int | None = 1_000_00
         "states rendered both ways. Paper, dtc: image MSE 0.01; feature MSE "
         + ", ".join(f"{LABELS[m]} {v}" for m, v in PAPER_FEATURE_MSE_DTC.items())
         + ".",
-        *_study_note(marked),
+        *_study_note(marked, stood_in),
     )
     return Table(
         "table3",
@@ -692,7 +730,9 @@ def _robustness(c: dict) -> str:
     else:
         head = _num(c["values"][0]) if n else "n/a"
     skipped = f"; {c['n_a']} n/a" if c["n_a"] else ""
-    return _mark(f"{head} ({n} {'study' if n == 1 else 'studies'}{skipped})", c["backfilled"])
+    return _mark(
+        f"{head} ({n} {'study' if n == 1 else 'studies'}{skipped})", c["backfilled"], c["stood_in"]
+    )
 
 
 def table3_robustness(
@@ -706,8 +746,8 @@ def table3_robustness(
     cols = ("margin kept at 320x240", "feature MSE / image MSE")
     cells, text = {}, {}
     for m in rows:
-        kept = {"values": [], "n_a": 0, "backfilled": 0}
-        ratio = {"values": [], "n_a": 0, "backfilled": 0}
+        kept = {"values": [], "n_a": 0, "backfilled": 0, "stood_in": 0}
+        ratio = {"values": [], "n_a": 0, "backfilled": 0, "stood_in": 0}
         for r in studied:
             if r.row != m or r.env not in ENVS_T1:
                 continue
@@ -720,8 +760,9 @@ def table3_robustness(
             else:
                 kept["n_a"] += 1
             ratio["values"].append(s["feature_mse"] / s["image_mse"])
-            kept["backfilled"] += back
-            ratio["backfilled"] += back
+            for c in (kept, ratio):
+                c["backfilled"] += back
+                c["stood_in"] += "stand_in" in s
         for c in (kept, ratio):
             c["ci"] = stats.seed_interval(c["values"])  # over studies: tasks and seeds pooled
         cells[m] = dict(zip(cols, (kept, ratio), strict=True))
@@ -735,7 +776,10 @@ def table3_robustness(
         "(n/a where the clean margin is 0 or less), and the feature MSE over the image MSE on "
         "the same paired states. The mean over a method's studies, all tasks and seeds pooled, "
         "with its 95 % bootstrap interval (rliable); 1 keeps the whole margin.",
-        *_study_note(sum(c[cols[0]]["backfilled"] for c in cells.values())),
+        *_study_note(
+            sum(c[cols[0]]["backfilled"] for c in cells.values()),
+            sum(c[cols[0]]["stood_in"] for c in cells.values()),
+        ),
     )
     return Table(
         "table3_robustness",
@@ -775,7 +819,7 @@ def noise_summary(runs: list[Run], policy: str = "greedy", steps: int | None = 1
     studied = [r for r in _budget(runs, steps) if study_of(r, "noise")]
     envs = tuple(e for e in (*ENVS_T1, *ENVS_T2) if any(r.env == e for r in studied))
     rows = rows_of(studied, envs, STUDY_METHODS)
-    cells, text = {}, {}
+    cells, text, stood_in = {}, {}, 0
     for m in rows:
         cells[m], text[m] = {}, {}
         for e in envs:
@@ -787,12 +831,16 @@ def noise_summary(runs: list[Run], policy: str = "greedy", steps: int | None = 1
             levels = {
                 k: [half_margin_level(s["curves"][k], zero[e]) for _, s in here] for k in NOISES
             }
-            cells[m][e] = {"seeds": [seed for seed, _ in here], **levels}
+            stood = [s["stand_in"] for _, s in here if "stand_in" in s]
+            cells[m][e] = {"seeds": [seed for seed, _ in here], **levels, "stand_ins": stood}
+            stood_in += len(stood)
             shown = lambda v: "holds" if v is None else str(v)  # noqa: E731
-            text[m][e] = (
+            text[m][e] = _mark(
                 f"sigma {', '.join(shown(v) for v in levels['gaussian'])}; "
                 f"s&p {', '.join(shown(v) for v in levels['salt_pepper'])} "
-                f"(seed{'s' * (len(here) > 1)} {', '.join(str(seed) for seed, _ in here)})"
+                f"(seed{'s' * (len(here) > 1)} {', '.join(str(seed) for seed, _ in here)})",
+                0,
+                len(stood),
             )
     notes = (
         "Each noise study (100 test episodes a level, the run's eval policy): the first level "
@@ -801,6 +849,7 @@ def noise_summary(runs: list[Run], policy: str = "greedy", steps: int | None = 1
         "cell on loc and reach); "
         "holds: never, up to sigma 0.2 or a share of 0.2; n/a: the clean score is not above "
         "random.",
+        *_study_note(0, stood_in),
     )
     return Table(
         "noise_summary",

@@ -7,11 +7,30 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Callable
+from pathlib import Path
 
 from experiments.train import guard, parse, split_debug
 from vrbfn_jax import config as C
 from vrbfn_jax import evaluate as E
-from vrbfn_jax import record, rundir
+from vrbfn_jax import kept, record, rundir
+
+
+def acted_with(path: Path) -> dict:
+    """Which run a study acts with (``run``), from which file (``agent``), and, for an agent
+    trained again after the cell's was lost (``experiments.tools.retrain``), how it was made and
+    whether it repeats the cell (``retrained``)."""
+    out = {"run": str(path), "agent": kept.FILE if (path / kept.FILE).exists() else "checkpoints"}
+    if made := rundir.read_json(path / rundir.RETRAINED_RECORD):
+        out["retrained"] = {
+            "placed": made["placed"],
+            "repeats_the_cell": made["verdict"]["same"],
+            "cell": made["cell"],
+            "machine_type": made["machine_type"],
+            "cell_machine_type": made["cell_machine_type"],
+            "command": made["record"]["command"],
+            "commit": made["record"]["commit"],
+        }
+    return out
 
 
 def main(
@@ -41,9 +60,9 @@ def main(
         log = lambda m: print(m, flush=True)  # noqa: E731
         with E.hold_trained(cfg, log):
             result = study(cfg, args, log)
-            out = record.write_json(
-                rundir.run_path(cfg) / f"study_{name}.json", {"study": name, **result}, stamp
-            )
+            path = rundir.run_path(cfg)
+            body = {"study": name, **acted_with(path), **result}
+            out = record.write_json(path / f"study_{name}.json", body, stamp)
         print(f"wrote {out}")
         return 0
 
