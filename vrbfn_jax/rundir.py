@@ -322,13 +322,13 @@ DRAIN_S = 30.0
 
 def _run_sync_drained(coro):
     """Orbax's ``asyncio_utils._run_sync_via_new_loop`` (each synchronous save's coroutine on an
-        event loop of its own, closed after it), but the loop closes only once every task on it has
-        finished. When one write of a save fails (a full disk), the save's coroutine raises while
-        its other TensorStore writes are still in flight; their completion callbacks, from
-        TensorStore's threads, then post to a loop that Orbax has closed, and each prints a
-        traceback (``RuntimeError: Event loop is closed``) after the save's error has been
-        reported. Waiting for them (each ends at once: it writes or fails) ends those callbacks
-        on the open loop. A task still pending after ``DRAIN_S`` is cancelled, and the exceptions of
+    event loop of its own, closed after it), but the loop closes only once every task on it has
+    finished. When one write of a save fails (a full disk), the save's coroutine raises while
+    its other TensorStore writes are still in flight; their completion callbacks, from
+    TensorStore's threads, then post to a loop that Orbax has closed, and each prints a
+    traceback (``RuntimeError: Event loop is closed``) after the save's error has been
+    reported. Waiting for them (each ends at once: it writes or fails) ends those callbacks on
+    the open loop. A task still pending after ``DRAIN_S`` is cancelled, and the exceptions of
     the tasks that failed beside the save's own are taken as read."""
     loop = asyncio.new_event_loop()
     created: list[asyncio.Task] = []
