@@ -55,7 +55,7 @@ def test_a_run_that_repeats_the_cell_gives_it_its_agent(tmp_path, trained_cell, 
     # A study of the cell names the run, its agent file, and how that file came to be.
     assert resize.main([*SMALL, "--runs", str(results), "--", "--frames", "3"]) == 0
     study = json.loads((cell / "study_resize.json").read_text())
-    assert study["run"] == str(cell.resolve()) and study["agent"] == kept.FILE
+    assert study["run"] == str(cell.resolve()) and study["agent"] == kept.FILE  # not in ROOT
     assert study["retrained"]["repeats_the_cell"] is True
     # Once it keeps its agent, the cell needs nothing more.
     assert retrain.main(_args(results, tmp_path)) == 0
@@ -138,3 +138,10 @@ def test_bad_input_is_one_line(tmp_path, capsys):
     random = ["--env", "dtc", "--method", "random", "--seed", "0", "--results", str(results)]
     exits_2_with_one_line(random, "no agent to train", capsys, main=retrain.main)
     exits_2_with_one_line([*args, "--sed", "1"], "sed", capsys, main=retrain.main)
+
+
+def test_a_study_names_a_committed_run_by_its_place_in_the_checkout():
+    from experiments.studies.common import acted_with
+
+    got = acted_with(record.ROOT / "results" / "loc" / "vrbfn" / "seed0")
+    assert got == {"run": "results/loc/vrbfn/seed0", "agent": kept.FILE}

@@ -19,7 +19,8 @@ def acted_with(path: Path) -> dict:
     """Which run a study acts with (``run``), from which file (``agent``), and, for an agent
     trained again after the cell's was lost (``experiments.tools.retrain``), how it was made and
     whether it repeats the cell (``retrained``)."""
-    out = {"run": str(path), "agent": kept.FILE if (path / kept.FILE).exists() else "checkpoints"}
+    shown = path.relative_to(record.ROOT) if path.is_relative_to(record.ROOT) else path
+    out = {"run": str(shown), "agent": kept.FILE if (path / kept.FILE).exists() else "checkpoints"}
     if made := rundir.read_json(path / rundir.RETRAINED_RECORD):
         out["retrained"] = {
             "placed": made["placed"],
