@@ -150,3 +150,23 @@ def test_half_margin_level_is_the_first_level_below_half_the_clean_margin():
     assert tables.half_margin_level(curve(10, 8, 5.9, 1), zero=2.0) == 0.05  # 3.9 < 4
     assert tables.half_margin_level(curve(10, 9, 8, 7), zero=2.0) is None  # holds
     assert tables.half_margin_level(curve(1, 1, 1, 1), zero=2.0) == "n/a"
+
+
+def test_noise_summary_reads_reach_on_the_outcome_scale_of_its_random_floor(tmp_path):
+    """reach's floor is the random cell's outcome (-1): the margin is the outcome's, not the
+    native return's (about -2.7 here, which against -1 would read as "not above random")."""
+    root = tmp_path / "results"
+    for seed in range(2):
+        rnd = fixture_run(root, "reach", "random", seed, [-4.0, -4.0])
+        ev = json.loads((rnd / "eval.json").read_text())
+        (rnd / "eval.json").write_text(json.dumps({**ev, "outcome": {"mean": -1.0, "std": 0.0}}))
+    cnn = fixture_run(root, "reach", "cnn", 0, [-2.7])
+    point = lambda lv, outcome: {  # noqa: E731
+        "level": lv,
+        "eval": {"native_return": {"mean": -2.7}, "outcome": {"mean": outcome}},
+    }
+    curve = [point(0.0, -0.2), point(0.05, -0.5), point(0.1, -0.7)]  # margins 0.8, 0.5, 0.3
+    study = {"curves": {"gaussian": curve, "salt_pepper": curve}}
+    (cnn / "study_noise.json").write_text(json.dumps(study))
+    t = tables.noise_summary(tables.find_runs([root]), steps=None)
+    assert t.cells["cnn"]["reach"]["gaussian"] == [0.1]

@@ -829,7 +829,8 @@ def noise_summary(runs: list[Run], policy: str = "greedy", steps: int | None = 1
                 cells[m][e], text[m][e] = None, "no study" if not here else "no random cell"
                 continue
             levels = {
-                k: [half_margin_level(s["curves"][k], zero[e]) for _, s in here] for k in NOISES
+                k: [half_margin_level(s["curves"][k], zero[e], STATISTIC[e]) for _, s in here]
+                for k in NOISES
             }
             stood = [s["stand_in"] for _, s in here if "stand_in" in s]
             cells[m][e] = {"seeds": [seed for seed, _ in here], **levels, "stand_ins": stood}
