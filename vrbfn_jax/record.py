@@ -77,9 +77,16 @@ def machine_type(m: dict) -> str:
     cpu = m.get("cpu", "unknown")
     if "isa" not in m:
         return f"{cpu} [flags unknown]"
-    digest = hashlib.sha1(json.dumps([cpu, sorted(m["isa"])]).encode()).hexdigest()[:8]
     marks = [f for f in ("avx2", "avx512f", "amx_tile") if f in m["isa"]]
-    return f"{cpu} ({', '.join(marks) or 'no avx2'}) [{digest}]"
+    return f"{cpu} ({', '.join(marks) or 'no avx2'}) [{type_id(m)}]"
+
+
+def type_id(m: dict) -> str:
+    """The id in a machine record's type (it must have flags): a hash of the model and the flag
+    set, so that equal ids repeat each other bit for bit."""
+    return hashlib.sha1(
+        json.dumps([m.get("cpu", "unknown"), sorted(m["isa"])]).encode()
+    ).hexdigest()[:8]
 
 
 def _versions() -> dict:

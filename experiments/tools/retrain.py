@@ -54,11 +54,11 @@ def cell_path(results: Path, env: str, method: str, seed: int, label: str = "") 
     return Path(results) / env / (f"{method}-{label}" if label else method) / f"seed{seed}"
 
 
-def stand_in_path(results: Path, cell: Path, machine_type: str) -> Path:
-    """Where the run trained again in ``cell``'s place on ``machine_type`` (``record``'s
-    ``<model> (<flags>) [<id>]``) lives: under ``<results>/retrained/<id>/``."""
+def stand_in_path(results: Path, cell: Path, type_id: str) -> Path:
+    """Where the run trained again in ``cell``'s place on the machine type ``type_id``
+    (``record.type_id``) lives: under ``<results>/retrained/<type_id>/``."""
     rel = cell.resolve().relative_to(Path(results).resolve())
-    return Path(results) / rundir.RETRAINED / machine_type.rsplit("[", 1)[-1].rstrip("]") / rel
+    return Path(results) / rundir.RETRAINED / type_id / rel
 
 
 def cell_config(cell: Path) -> C.TrainConfig:
@@ -101,7 +101,8 @@ def retrain(cell: Path, results: Path, scratch: Path, log=print) -> Path:
         raise C.ConfigError(f"training again stopped ({outcome.status}); run the command again")
     new = rundir.run_path(cfg)
     verdict = compare_runs.compare(cell, new)
-    here = record.machine()["type"]
+    machine = record.machine()
+    here = machine["type"]
     theirs = rundir.read_record(cell).get("record", {}).get("machine", {}).get("type")
     body = {
         "retrained": str(new),
@@ -119,7 +120,7 @@ def retrain(cell: Path, results: Path, scratch: Path, log=print) -> Path:
         )
         log(f"the run repeats {cell} bit for bit: its agent is now the cell's ({kept.FILE})")
         return cell
-    dest = stand_in_path(results, cell, here)
+    dest = stand_in_path(results, cell, record.type_id(machine))
     dest.mkdir(parents=True, exist_ok=True)
     for name in KEPT_FILES:
         if (new / name).exists():
