@@ -209,16 +209,23 @@ def test_report_names_which_of_ours_each_ratio_uses(tmp_path):
     rec = {"machine": {"type": "AMD EPYC [1]"}, "date": "2026-12-23T00:00:00"}
     for peer, sps in (("ours_vrbfn", 1000.0), ("ours_cnn", 400.0), ("sample_factory", 200.0)):
         _part(tmp_path, "hgs", peer, "throughput", machine="AMD EPYC [1]", steps_per_s=sps)
+    _part(tmp_path, "dtc", "ours_cnn", "throughput", steps_per_s=300.0)
     path = tmp_path / "bench_peers.json"
     merged = peers.merge(tmp_path)
     for parts in merged["tasks"]["hgs"].values():
         parts["throughput"]["record"] = rec
+    merged["tasks"]["dtc"]["ours_cnn"]["throughput"]["record"] = {
+        "machine": {"type": "Intel Xeon [2]"},
+        "date": "2026-12-20T00:00:00",
+    }
     path.write_text(json.dumps(merged))
     md = report.markdown(path)
     row = next(line for line in md.splitlines() if "Sample Factory" in line)
     assert "| 200 | 0.20x `vrbfn`, 0.50x `cnn` | no run | - |" in row
-    line = report.line(path)
-    assert "on hgs, ours at `vrbfn` 1,000 and `cnn` 400 agent steps/s" in line
+    assert "(`make bench-peers`; dtc: 2, 2026-12-20; hgs: 1, 2026-12-23)" in md
+    line = report.line(path)  # each task names the machine type its ratios were taken on
+    assert "on dtc (2, 2026-12-20), ours at `cnn` 300 agent steps/s." in line
+    assert "on hgs (1, 2026-12-23), ours at `vrbfn` 1,000 and `cnn` 400 agent steps/s" in line
     assert "Sample Factory 0.20x `vrbfn`, 0.50x `cnn`." in line and "return" not in line
     old = tmp_path / "old.json"
     old.write_text(json.dumps({"ratio_sb3_to_ours": 2.4}))  # the layout before the parts
@@ -240,7 +247,7 @@ def test_report_gives_the_return_ratio_once_both_walls_ran(tmp_path):
     path.write_text(json.dumps(merged))
     line = report.line(path)
     assert "Sample Factory 0.50x `vrbfn` (return at equal wall time: 1.50x `vrbfn`)" in line
-    assert "(`make bench-peers`; 2026-12-24; 1)" in line
+    assert "(`make bench-peers`): on dtc (1, 2026-12-24), ours at `vrbfn` 1,000" in line
 
 
 def test_cpu_busy_reads_proc_stat(tmp_path, monkeypatch):

@@ -70,15 +70,15 @@ def _load(path: Path) -> dict | None:
     return merged if "tasks" in merged else None
 
 
-def _when(merged: dict) -> tuple[str, str]:
-    """The parts' dates and machine types, each joined for a sentence."""
+def _when(merged: dict, task: str) -> str:
+    """``"bc1bcd7a, 2026-12-23 and 2026-12-24"``: the machine types and dates of a task's parts.
+    Each task's ratios are within one type, but two tasks may have been timed on two types."""
     types, dates = set(), set()
-    for peers in merged["tasks"].values():
-        for parts in peers.values():
-            for p in parts.values():
-                types.add(tables.machine_id(p["record"]["machine"]["type"]))
-                dates.add(p["record"]["date"][:10])
-    return ", ".join(sorted(dates)), ", ".join(sorted(types))
+    for parts in merged["tasks"][task].values():
+        for p in parts.values():
+            types.add(tables.machine_id(p["record"]["machine"]["type"]))
+            dates.add(p["record"]["date"][:10])
+    return f"{', '.join(sorted(types))}, {' and '.join(sorted(dates))}"
 
 
 def _peer_clause(merged: dict, task: str, peer: str) -> str:
@@ -103,17 +103,13 @@ def line(path: Path = PATH) -> str:
             if "throughput" in peers.get(p, {})
         ]
         theirs = [c for peer in SHORT if (c := _peer_clause(merged, task, peer))]
-        text = f"on {task}" + (f", ours at {' and '.join(ours)} agent steps/s" if ours else "")
+        text = f"on {task} ({_when(merged, task)})"
+        text += f", ours at {' and '.join(ours)} agent steps/s" if ours else ""
         if theirs:
             text += "; the peers as multiples of ours: " + "; ".join(theirs)
         if ours or theirs:
             out.append(text)
-    dates, types = _when(merged)
-    return (
-        f"Whole commands on the same 2 cores (`make bench-peers`; {dates}; {types}): "
-        + ". And ".join(out)
-        + "."
-    )
+    return "Whole commands on the same 2 cores (`make bench-peers`): " + ". And ".join(out) + "."
 
 
 def markdown(path: Path = PATH) -> str:
@@ -134,11 +130,11 @@ def markdown(path: Path = PATH) -> str:
                 f"{_ratios(merged, task, peer, 'steps_per_s')} | "
                 f"{_wall_cell(parts.get('wall'))} | {_ratios(merged, task, peer, 'score')} |"
             )
-    dates, types = _when(merged)
+    when = "; ".join(f"{task}: {_when(merged, task)}" for task in sorted(merged["tasks"]))
     return "\n".join(
         [
             "Whole commands on the same 2 cores, one at a time (`make bench-peers`; "
-            f"{dates}; {types}). Throughput: agent steps "
+            f"{when}). Throughput: agent steps "
             "per second over a 200,000-step training command, start-up included. Equal wall "
             "time: each trains for the steps its throughput gives in 30 min (planned once more, "
             f"from its own speed, where that training missed 30 min by over "
