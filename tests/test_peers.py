@@ -274,6 +274,13 @@ def test_report_says_how_a_wall_part_was_planned():
     assert cell.endswith("took 15 min and scored 5; still over 20 % off the planned 30 min)")
     old = report._wall_cell({**base, "train_wall_s": 1000.0})  # before the second plan existed
     assert old.endswith("in 17 min (over 20 % off the planned 30 min)")
+    steady = {**base, "train_wall_s": 1800.0, "cpu_probe_s": {"start": 0.05, "end": 0.054}}
+    assert report._wall_cell(steady).endswith("in 30 min")
+    slowed = {**steady, "cpu_probe_s": {"start": 0.05, "end": 0.065}}
+    assert report._wall_cell(slowed).endswith(
+        "in 30 min (the host 30 % slower at its end: a fixed workload took 0.050 s at its "
+        "start, 0.065 s at its end)"
+    )
 
 
 def test_cpu_probe_is_the_best_of_its_repeats(monkeypatch):

@@ -15,6 +15,7 @@ from experiments.bench import peers as bench_peers
 from experiments.reports import tables
 
 PATH = Path(__file__).resolve().parents[2] / "results" / "bench_peers.json"
+SLOWED = 0.1  # a part's end probe this share over its start one is reported
 OURS = {"ours_vrbfn": "`vrbfn`", "ours_cnn": "`cnn`"}
 SHORT = {
     "sample_factory": "Sample Factory",
@@ -54,12 +55,27 @@ def _wall_cell(w: dict | None) -> str:
             if "native_return" in first
             else ""
         )
-        return cell + (
+        cell += (
             f" (planned from its own speed: the throughput's plan, {first['steps']:,} steps, "
             f"took {first['train_wall_s'] / 60:.0f} min{gave}"
             + (f"; still {missed})" if off else ")")
         )
-    return cell + (f" ({missed})" if off else "")
+    elif off:
+        cell += f" ({missed})"
+    return cell + _slowed(w.get("cpu_probe_s"))
+
+
+def _slowed(probe: dict | None) -> str:
+    """Where the host ran a fixed workload over ``SLOWED`` slower at a part's end than at its
+    start, by how much: a shared host can slow within the hour, and equal wall time is then
+    not equal work."""
+    if not probe or probe["end"] <= probe["start"] * (1 + SLOWED):
+        return ""
+    pct = (probe["end"] / probe["start"] - 1) * 100
+    return (
+        f" (the host {pct:.0f} % slower at its end: a fixed workload took "
+        f"{probe['start']:.3f} s at its start, {probe['end']:.3f} s at its end)"
+    )
 
 
 def _load(path: Path) -> dict | None:
