@@ -161,10 +161,13 @@ def test_noise_summary_reads_reach_on_the_outcome_scale_of_its_random_floor(tmp_
         ev = json.loads((rnd / "eval.json").read_text())
         (rnd / "eval.json").write_text(json.dumps({**ev, "outcome": {"mean": -1.0, "std": 0.0}}))
     cnn = fixture_run(root, "reach", "cnn", 0, [-2.7])
-    point = lambda lv, outcome: {  # noqa: E731
-        "level": lv,
-        "eval": {"native_return": {"mean": -2.7}, "outcome": {"mean": outcome}},
-    }
+
+    def point(lv, outcome):
+        return {
+            "level": lv,
+            "eval": {"native_return": {"mean": -2.7}, "outcome": {"mean": outcome}},
+        }
+
     curve = [point(0.0, -0.2), point(0.05, -0.5), point(0.1, -0.7)]  # margins 0.8, 0.5, 0.3
     study = {"curves": {"gaussian": curve, "salt_pepper": curve}}
     (cnn / "study_noise.json").write_text(json.dumps(study))
