@@ -4,6 +4,7 @@ the parts' bookkeeping (skip, merge, ratios on one machine type) and bad input."
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -118,9 +119,48 @@ def test_a_failed_test_repeats_only_the_test(tmp_path, monkeypatch):
         peers.wall(*args)
     got = peers.wall(*args)
     assert calls == ["train", "eval", "eval"]
-    assert got["steps"] == 42 and got["train_wall_s"] == 60.0 and not got["resumed"]
+    assert got["steps"] == 42 and got["train_wall_s"] == 60.0
     assert got["native_return"]["mean"] == 2.0
     assert got["planned_from"] == "throughput" and got["first_plan"] is None
+
+
+def _fake_sb3(trains: list, wall_s: float = 60.0):
+    """A stand-in for ``_run`` on SB3's commands: each training writes its model file."""
+
+    def run(cmd, log):
+        out = Path(cmd[cmd.index("--out") + 1])
+        if cmd[3] == "train":
+            trains.append(out.parent.name)
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.write_text("model")
+            return wall_s, {"steps": int(cmd[cmd.index("--steps") + 1])}
+        return 1.0, {"returns": [1.0, 3.0]}
+
+    return run
+
+
+def test_an_unfinished_training_starts_over(tmp_path, monkeypatch):
+    """A stopped training's checkpoints are never resumed: the wall would time only the rest."""
+    _part(tmp_path, "hgs", "sb3_our_cnn", "throughput", steps_per_s=100.0)
+    stale = tmp_path / "runs" / "hgs" / "sb3_our_cnn" / "checkpoint_000001.pth"
+    stale.parent.mkdir(parents=True)
+    stale.write_text("from a stopped try")
+    trains = []
+    monkeypatch.setattr(peers, "_run", _fake_sb3(trains))
+    got = peers.wall("sb3_our_cnn", "hgs", 1.0, 2, tmp_path, tmp_path / "runs")
+    assert trains == ["sb3_our_cnn"] and not stale.exists()
+    assert got["train_wall_s"] == 60.0 and got["steps"] == 6000
+
+
+def test_redo_trains_again(tmp_path, monkeypatch):
+    _part(tmp_path, "hgs", "sb3_our_cnn", "throughput", steps_per_s=100.0)
+    trains = []
+    monkeypatch.setattr(peers, "_run", _fake_sb3(trains))
+    args = ("sb3_our_cnn", "hgs", 1.0, 2, tmp_path, tmp_path / "runs")
+    peers.wall(*args)
+    peers.wall(*args)  # finished: only tested again
+    peers.wall(*args, redo=True)
+    assert trains == ["sb3_our_cnn", "sb3_our_cnn"]
 
 
 @pytest.mark.parametrize("first_wall, replanned", [(50.0, False), (70.0, False), (30.0, True)])
@@ -149,7 +189,7 @@ def test_a_training_off_its_minutes_is_planned_again(first_wall, replanned, tmp_
     again = str(runs / "sb3_our_cnn-replanned" / "model.zip")
     assert trains == [(6000, str(runs / "sb3_our_cnn" / "model.zip")), (12000, again)]
     assert evals == [again]  # the second plan's model is the one tested
-    assert got["first_plan"] == {"steps": 6000, "train_wall_s": 30.0, "resumed": False}
+    assert got["first_plan"] == {"steps": 6000, "train_wall_s": 30.0}
     assert got["steps"] == 12000 and got["train_wall_s"] == 55.0
     assert got["planned_from"] == "its first training's speed"
     trains.clear()
@@ -198,7 +238,7 @@ def test_ours_end_to_end(tmp_path):
     assert tp["steps"] == 1024 and tp["steps_per_s"] > 0 and tp["record"]["commit"]
     wall = json.loads((tmp_path / "peers" / "dtc" / "ours_vrbfn-wall.json").read_text())
     assert wall["steps"] == peers._ours_steps(peers.planned_steps(tp["steps_per_s"], 0.4))
-    assert wall["native_return"]["episodes"] == 2 and not wall["resumed"]
+    assert wall["native_return"]["episodes"] == 2
     merged = json.loads((tmp_path / "bench_peers.json").read_text())
     assert set(merged["tasks"]["dtc"]["ours_vrbfn"]) == {"throughput", "wall"}
 

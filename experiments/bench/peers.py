@@ -22,10 +22,11 @@ Two parts for each (peer, task), each its own invocation with its own record, wr
   learns, so fewer resets), so a training whose wall misses the minutes by more than
   ``--tolerance`` (20 %) is planned once more, from its own steps over its own wall, and trained
   again from scratch; the part keeps the first plan's figures beside the second's. Its run
-  directory, under ``runs/bench_peers/<task>/<peer>/`` (the second plan's, ``<peer>-replanned/``),
-  lets ours and Sample Factory resume after a stop; SB3 has no checkpoints and starts again. Its
-  ``trained.json`` keeps the training's figures before the test episodes run, so a failed test
-  repeats only the test.
+  directory is ``runs/bench_peers/<task>/<peer>/`` (the second plan's, ``<peer>-replanned/``).
+  A wall cannot span a resume, so a training stopped half way starts over (its directory
+  removed) instead of resuming from its checkpoints; a finished one keeps its figures in
+  ``trained.json`` before the test episodes run, so a failed test repeats only the test, and
+  ``--redo`` removes both directories and trains again.
 
 After each part the parts are merged into ``results/bench_peers.json``: every figure, and ratios
 to ours (Sample Factory against ``ours_vrbfn`` and ``ours_cnn``, SB3 against ``ours_cnn``) where
@@ -42,6 +43,7 @@ import dataclasses
 import json
 import math
 import shlex
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -167,22 +169,24 @@ def throughput(peer: str, task: str, steps: int, runs: Path) -> dict:
 
 
 def _train(peer: str, task: str, steps: int, workdir: Path, episodes: int, log: Path) -> dict:
-    """Trains ``peer`` for ``steps`` in ``workdir``: ``{"steps", "train_wall_s", "resumed"}``,
-    or the figures of the training already there."""
+    """Trains ``peer`` for ``steps`` in ``workdir``: ``{"steps", "train_wall_s"}``, or the
+    figures of the training already finished there."""
     # Kept before the test episodes run, so that a failed test repeats only the test and never
-    # trains again (a second training would be a resumed one, whose wall no longer says what
-    # the minutes gave).
+    # trains again.
     trained_path = workdir / "trained.json"
     if trained_path.exists():
         return json.loads(trained_path.read_text())
-    resumed = workdir.exists()
+    if workdir.exists():
+        # Every trainer here resumes from its checkpoints, and a wall cannot span a resume: it
+        # would time the rest of the steps alone. An unfinished training starts over.
+        print(f"{task} {peer}: {workdir} holds an unfinished training; starting over", flush=True)
+        shutil.rmtree(workdir)
     train_wall, out = _run(train_command(peer, task, steps, workdir, episodes), log)
     if peer.startswith("ours_"):
         train_wall -= _ours_eval(workdir, task, peer)["wall_s"]  # it ran its test too
     trained = {
         "steps": out.get("steps") or _ours_steps(steps),
         "train_wall_s": round(train_wall, 1),
-        "resumed": resumed,
     }
     workdir.mkdir(parents=True, exist_ok=True)
     trained_path.write_text(json.dumps(trained))
@@ -202,12 +206,19 @@ def wall(
     results: Path,
     runs: Path,
     tolerance: float = TOLERANCE,
+    redo: bool = False,
 ) -> dict:
+    """Trains ``peer`` for ``minutes`` at its measured speed (again, from its own speed, where
+    that missed by more than ``tolerance``) and tests it. Trainings finished in ``runs`` by an
+    earlier try are kept (only their test repeats) unless ``redo``."""
     tp = read_part(results, task, peer, "throughput")
     if tp is None:
         raise PeerError(f"{task} {peer}: the wall part needs its throughput part first")
     log = runs / "logs" / f"{task}-{peer}-wall.log"
     workdir = runs / task / peer
+    if redo:
+        for old in (workdir, runs / task / f"{peer}-replanned"):
+            shutil.rmtree(old, ignore_errors=True)
     trained = _train(peer, task, planned_steps(tp["steps_per_s"], minutes), workdir, episodes, log)
     first = None
     if off_plan(trained["train_wall_s"], minutes, tolerance):
@@ -229,7 +240,6 @@ def wall(
         "planned_from": "throughput" if first is None else "its first training's speed",
         "first_plan": first,
         "train_wall_s": trained["train_wall_s"],
-        "resumed": trained["resumed"],
         "native_return": result,
     }
 
@@ -328,9 +338,8 @@ def run_part(peer: str, task: str, part: str, args) -> Path:
     if part == "throughput":
         figures = throughput(peer, task, args.steps, args.runs)
     else:
-        figures = wall(
-            peer, task, args.minutes, args.episodes, args.results, args.runs, args.tolerance
-        )
+        figures = wall(peer, task, args.minutes, args.episodes, args.results, args.runs,
+                       args.tolerance, redo=args.redo)  # fmt: skip
     figures = {
         "peer": peer,
         "task": task,
