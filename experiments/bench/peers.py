@@ -215,9 +215,9 @@ def wall(
     if tp is None:
         raise PeerError(f"{task} {peer}: the wall part needs its throughput part first")
     log = runs / "logs" / f"{task}-{peer}-wall.log"
-    workdir = runs / task / peer
+    workdir, replanned = runs / task / peer, runs / task / f"{peer}-replanned"
     if redo:
-        for old in (workdir, runs / task / f"{peer}-replanned"):
+        for old in (workdir, replanned):
             shutil.rmtree(old, ignore_errors=True)
     trained = _train(peer, task, planned_steps(tp["steps_per_s"], minutes), workdir, episodes, log)
     first = None
@@ -226,7 +226,7 @@ def wall(
         if peer.startswith("ours_"):  # ours ran its test episodes too: what the first plan gave
             first["native_return"] = score(summary=_ours_eval(workdir, task, peer))
         own_speed = trained["steps"] / trained["train_wall_s"]
-        workdir = runs / task / f"{peer}-replanned"
+        workdir = replanned
         trained = _train(peer, task, planned_steps(own_speed, minutes), workdir, episodes, log)
     if peer.startswith("ours_"):
         result = score(summary=_ours_eval(workdir, task, peer))
