@@ -290,6 +290,32 @@ def test_report_gives_the_return_ratio_once_both_walls_ran(tmp_path):
     assert "(`make bench-peers`): on dtc (1, 2026-12-24), ours at `vrbfn` 1,000" in line
 
 
+def test_verdict_reads_the_intervals(tmp_path):
+    from experiments.reports import peers as report
+
+    walls = {  # (task, peer): steps/s and the test return's interval
+        ("dtc", "ours_cnn"): (400.0, 20.0, 1.0),
+        ("dtc", "sb3_our_cnn"): (300.0, 19.5, 1.0),  # overlapping: level
+        ("hgs", "ours_cnn"): (400.0, 1300.0, 100.0),
+        ("hgs", "sb3_our_cnn"): (300.0, 1100.0, 50.0),  # apart, below: behind
+        ("hgs", "ours_vrbfn"): (1000.0, 900.0, 100.0),
+        ("hgs", "sample_factory"): (900.0, 1100.0, 50.0),  # apart, above: ahead
+    }
+    for (task, peer), (sps, ret, half) in walls.items():
+        _part(tmp_path, task, peer, "throughput", steps_per_s=sps)
+        band = {"mean": ret, "ci95": [ret - half, ret + half]}
+        _part(tmp_path, task, peer, "wall", steps=9, train_wall_s=60, native_return=band)
+    path = tmp_path / "bench_peers.json"
+    path.write_text(json.dumps(peers.merge(tmp_path)))
+    got = report.verdict(path)
+    assert got.startswith(
+        "A peer steps at least as fast as ours: Sample Factory on hgs (against `cnn`)."
+    )
+    assert "Sample Factory is ahead of `vrbfn` on hgs, behind `cnn` on hgs; " in got
+    assert got.endswith("SB3 with the paper's CNN is level with `cnn` on dtc, behind `cnn` on hgs.")
+    assert report.verdict(tmp_path / "none.json") == ""
+
+
 def test_cpu_busy_reads_proc_stat(tmp_path, monkeypatch):
     stat = tmp_path / "stat"
     lines = iter(["cpu  100 0 100 800 0 0 0 0 0 0\n", "cpu  250 0 150 900 0 0 0 0 0 0\n"])

@@ -128,6 +128,52 @@ def line(path: Path = PATH) -> str:
     return "Whole commands on the same 2 cores (`make bench-peers`): " + ". And ".join(out) + "."
 
 
+def _standing(peer: dict, ours: dict) -> str:
+    """Where the peer's test return stands against ours by their 95 % intervals: "ahead of" or
+    "behind" where the intervals are apart, "level with" where they overlap."""
+    (p_low, p_high), (o_low, o_high) = peer["ci95"], ours["ci95"]
+    return "ahead of" if p_low > o_high else "behind" if p_high < o_low else "level with"
+
+
+def verdict(path: Path = PATH) -> str:
+    """The answer in plain words: whether ours steps faster than every peer, and where each
+    peer's return at equal wall time stands against each of ours it is compared with, by the
+    intervals; "" when nothing ran."""
+    merged = _load(path)
+    if merged is None:
+        return ""
+    quicker = [
+        f"{SHORT[pair.split('/')[0]]} on {task} (against {OURS[pair.split('/')[1]]})"
+        for task, pairs in sorted(merged["ratios"].items())
+        for pair, row in pairs.items()
+        if row.get("steps_per_s") is not None and row["steps_per_s"] >= 1
+    ]
+    out = [
+        "Ours takes more agent steps a second than each peer on every task."
+        if not quicker
+        else "A peer steps at least as fast as ours: " + ", ".join(quicker) + "."
+    ]
+    standings = []
+    for peer, name in SHORT.items():
+        clauses = []
+        for ours, ours_name in OURS.items():
+            by = {}
+            for task, pairs in sorted(merged["ratios"].items()):
+                if "score" not in pairs.get(f"{peer}/{ours}", {}):
+                    continue
+                walls = [merged["tasks"][task][p]["wall"]["native_return"] for p in (peer, ours)]
+                by.setdefault(_standing(*walls), []).append(task)
+            clauses += [f"{s} {ours_name} on {' and '.join(t)}" for s, t in by.items()]
+        if clauses:
+            standings.append(f"{name} is {', '.join(clauses)}")
+    if standings:
+        out.append(
+            "At equal wall time, by the 95 % intervals of the test returns (apart, or "
+            "overlapping: level): " + "; ".join(standings) + "."
+        )
+    return " ".join(out)
+
+
 def markdown(path: Path = PATH) -> str:
     """The table, or ``""`` while ``bench_peers.json`` has no part in this layout."""
     merged = _load(path)

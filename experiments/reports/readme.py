@@ -299,7 +299,7 @@ def peers_block() -> str:
     text = peers.line()
     if not text:
         return "No run of `make bench-peers` is committed yet."
-    return f"{text} Each part's figures: [`results/peers.md`](results/peers.md)."
+    return f"{text} {peers.verdict()} Each part's figures: [`results/peers.md`](results/peers.md)."
 
 
 def native_agent() -> str:
