@@ -115,7 +115,8 @@ def _versus(t: dict, task: str, ref: str, other: str) -> str | None:
     ma = (a.get("seed_ci") or {"mean": a["mean"]})["mean"]
     mb = (b.get("seed_ci") or {"mean": b["mean"]})["mean"]
     word = "ahead of" if ma > mb else "behind"
-    return f"{word} {_label(t, other)} ({_num(ma)} against {_num(mb)}, {_apart(a, b)})"
+    name = "random actions" if other == "random" else _label(t, other)
+    return f"{word} {name} ({_num(ma)} against {_num(mb)}, {_apart(a, b)})"
 
 
 def claim1() -> str:
@@ -175,30 +176,43 @@ def _robust(c: dict) -> str:
 
 
 def claim3() -> str:
-    """The paper's third claim: the PyBullet tasks' cells that have runs."""
+    """The paper's third claim, task by task: VRBFN against each baseline and random actions,
+    the CNNs against random actions (the paper's "fail"), then across both tasks."""
     t = _load("table2")
-    run = {
-        c: [_label(t, m) for m in t["rows"] if m != "random" and (t["cells"].get(m) or {}).get(c)]
-        for c in t["columns"]
-    }
-    said = "; ".join(f"{c}: {', '.join(v) or 'none'}" for c, v in run.items())
+    lines = [
+        "**Claim 3, fixed extractors learn the PyBullet tasks where the CNNs fail (Table 2): "
+        "open.** The seeds' means, task by task "
+        "([`results/table2.md`](results/table2.md)):"
+    ]
+    for task in t["columns"]:
+        said = [v for m in (*BASELINES, "random") if (v := _versus(t, task, "vrbfn", m))]
+        cnns = [
+            f"{_label(t, m)} {v}"
+            for m in ("cnn", "cnn_auto")
+            if (v := _versus(t, task, m, "random"))
+        ]
+        missing = [_label(t, m) for m in BASELINES if not (t["cells"].get(m) or {}).get(task)]
+        text = f"VRBFN {'; '.join(said)}." if said else "VRBFN has no run yet."
+        if cnns:
+            text += " The CNNs: " + "; ".join(cnns) + "."
+        if missing:
+            text += f" No run yet: {', '.join(missing)}."
+        paper = [f"{_label(t, m)} {_paper(t, m, task)}" for m in ("vrbfn", *BASELINES)]
+        text += f" The paper: {', '.join(paper)}."
+        lines.append(f"- {task}: {text}")
     x = _load("table2_across")
     across = [
         f"{_label(x, m)} {p['value']:.2f} [{p['low']:.2f}, {p['high']:.2f}]"
         for m in x["rows"]
         if m != "vrbfn" and (p := x["cells"][m].get("p_reference_better"))
     ]
-    both = (
-        f" Across both tasks, the probability that a VRBFN run beats a run of each: "
+    lines.append(
+        "- across both tasks, the probability that a VRBFN run beats a run of each: "
         f"{', '.join(across)}."
         if across
-        else " No baseline has two seeds on both tasks yet, so there is no figure across them."
+        else "- across both tasks: no baseline has two seeds on both yet, so no figure."
     )
-    return (
-        "**Claim 3, fixed extractors learn the PyBullet tasks where the CNNs fail (Table 2): "
-        f"open.** The methods with a run so far are, {said} "
-        "([`results/table2.md`](results/table2.md))." + both
-    )
+    return "\n".join(lines)
 
 
 def across() -> str:
