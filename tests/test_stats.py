@@ -140,6 +140,17 @@ def test_table3_robustness_is_the_margin_kept_over_random_and_the_mse_ratio(tmp_
     assert sorted(kept["values"]) == pytest.approx(want) and kept["n_a"] == 1
     assert t.cells["cnn"]["feature MSE / image MSE"]["values"] == pytest.approx([0.2] * 3)
     assert "(2 studies; 1 n/a)" in t.text["cnn"]["margin kept at 320x240"]
+    assert t.paper["cnn"]["margin kept at 320x240"] == tables.paper_robustness("cnn")[0]
+
+
+def test_the_papers_robustness_is_its_table3_against_its_table1_over_random():
+    # CNN, from the paper's Tables 1 and 3 (random agent 0.14, 308, -0.07): dtc (1.01 - 0.14) /
+    # (10.5 - 0.14), hgs (348 - 308) / (351 - 308); on mwh its clean margin is 0, so no share.
+    kept, ratio = tables.paper_robustness("cnn")
+    assert kept[0] == pytest.approx(((1.01 - 0.14) / (10.5 - 0.14) + 40 / 43) / 2)
+    assert ratio is None  # the paper gives CNN no feature MSE
+    assert tables.paper_robustness("vrbfn")[1][0] == pytest.approx(0.003 / 0.01)
+    assert tables.paper_robustness("vrbfn_learned") == (None, None)  # not in the paper
 
 
 def test_half_margin_level_is_the_first_level_below_half_the_clean_margin():

@@ -154,6 +154,7 @@ def claim2() -> str:
     col = r["columns"][0]
     kept = [
         f"{_label(r, m)} {_robust(c)}"
+        + (f", paper {_num(p[0])}" if (p := r["paper"][m][col]) else "")
         for m in r["rows"]
         if (c := r["cells"][m][col])["values"] or c["n_a"]
     ]
@@ -162,7 +163,8 @@ def claim2() -> str:
         f"(Table 3): open.** {pairs} of its {full} (method, task) pairs have a study, at "
         f"{seeds} seed{'s' * (seeds > 1)} at most ([`results/table3.md`](results/table3.md)). "
         "So far, the share of its margin over random actions that each keeps at 320 x 240, "
-        f"over its studies: {'; '.join(kept)} "
+        "over its studies, beside the paper's (its Tables 1 and 3, over its three tasks): "
+        f"{'; '.join(kept)} "
         "([`results/table3_robustness.md`](results/table3_robustness.md))."
     )
 

@@ -735,6 +735,24 @@ def _robustness(c: dict) -> str:
     )
 
 
+PAPER_IMAGE_MSE_DTC = 0.01
+
+
+def paper_robustness(method: str) -> tuple[tuple[float, None] | None, tuple[float, None] | None]:
+    """The paper's own figures for ``table3_robustness``: the share of its clean margin over its
+    random agent that ``method`` keeps at 320 x 240 (its Table 3 against its Table 1), averaged
+    over the ViZDoom tasks where that margin is above 0, and its feature MSE over its image MSE
+    (dtc only, the task it measured them on). None where the paper gives neither."""
+    shares = []
+    for e, at in PAPER_T3.get(method, {}).items():
+        zero, clean = PAPER[e]["random"][0], PAPER[e][method][0]
+        if clean - zero > 0:
+            shares.append((at[0] - zero) / (clean - zero))
+    kept = (sum(shares) / len(shares), None) if shares else None
+    mse = PAPER_FEATURE_MSE_DTC.get(method)
+    return kept, None if mse is None else (mse / PAPER_IMAGE_MSE_DTC, None)
+
+
 def table3_robustness(
     runs: list[Run], policy: str = "greedy", steps: int | None = 1_000_000
 ) -> Table:
@@ -775,7 +793,10 @@ def table3_robustness(
         "(score at 160 x 120 - random), random being the paper's random agent on that task "
         "(n/a where the clean margin is 0 or less), and the feature MSE over the image MSE on "
         "the same paired states. The mean over a method's studies, all tasks and seeds pooled, "
-        "with its 95 % bootstrap interval (rliable); 1 keeps the whole margin.",
+        "with its 95 % bootstrap interval (rliable); 1 keeps the whole margin. Paper: the same "
+        "share from its Tables 1 and 3, the mean over its three tasks (but where its clean "
+        "margin is 0 or less: CNN on mwh), and its feature MSE over its image MSE "
+        f"({PAPER_IMAGE_MSE_DTC}) on dtc, the one task it gives them for.",
         *_study_note(
             sum(c[cols[0]]["backfilled"] for c in cells.values()),
             sum(c[cols[0]]["stood_in"] for c in cells.values()),
@@ -789,9 +810,8 @@ def table3_robustness(
         cols,
         cells,
         text,
-        {},
+        {m: dict(zip(cols, paper_robustness(m), strict=True)) for m in rows},
         notes,
-        with_paper=False,
     )
 
 
