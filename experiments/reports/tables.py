@@ -738,16 +738,22 @@ def _robustness(c: dict) -> str:
 PAPER_IMAGE_MSE_DTC = 0.01
 
 
+def margin_kept(clean: float, moved: float, zero: float) -> float | None:
+    """The share of its clean margin over ``zero`` (random actions) that a score keeps when
+    perturbed: ``(moved - zero) / (clean - zero)``; None where the clean margin is 0 or less."""
+    return (moved - zero) / (clean - zero) if clean - zero > 0 else None
+
+
 def paper_robustness(method: str) -> tuple[tuple[float, None] | None, tuple[float, None] | None]:
     """The paper's own figures for ``table3_robustness``: the share of its clean margin over its
     random agent that ``method`` keeps at 320 x 240 (its Table 3 against its Table 1), averaged
     over the ViZDoom tasks where that margin is above 0, and its feature MSE over its image MSE
     (dtc only, the task it measured them on). None where the paper gives neither."""
-    shares = []
-    for e, at in PAPER_T3.get(method, {}).items():
-        zero, clean = PAPER[e]["random"][0], PAPER[e][method][0]
-        if clean - zero > 0:
-            shares.append((at[0] - zero) / (clean - zero))
+    shares = [
+        share
+        for e, at in PAPER_T3.get(method, {}).items()
+        if (share := margin_kept(PAPER[e][method][0], at[0], PAPER[e]["random"][0])) is not None
+    ]
     kept = (sum(shares) / len(shares), None) if shares else None
     mse = PAPER_FEATURE_MSE_DTC.get(method)
     return kept, None if mse is None else (mse / PAPER_IMAGE_MSE_DTC, None)
@@ -771,12 +777,15 @@ def table3_robustness(
                 continue
             s = study_of(r, "resize")
             back = int(rests_on_backfill(r, s))
-            clean = s["evals"]["160x120"]["native_return"]["mean"] - zero[r.env]
-            moved = s["evals"]["320x240"]["native_return"]["mean"] - zero[r.env]
-            if clean > 0:
-                kept["values"].append(moved / clean)
-            else:
+            share = margin_kept(
+                s["evals"]["160x120"]["native_return"]["mean"],
+                s["evals"]["320x240"]["native_return"]["mean"],
+                zero[r.env],
+            )
+            if share is None:
                 kept["n_a"] += 1
+            else:
+                kept["values"].append(share)
             ratio["values"].append(s["feature_mse"] / s["image_mse"])
             for c in (kept, ratio):
                 c["backfilled"] += back
@@ -794,8 +803,8 @@ def table3_robustness(
         "(n/a where the clean margin is 0 or less), and the feature MSE over the image MSE on "
         "the same paired states. The mean over a method's studies, all tasks and seeds pooled, "
         "with its 95 % bootstrap interval (rliable); 1 keeps the whole margin. Paper: the same "
-        "share from its Tables 1 and 3, the mean over its three tasks (but where its clean "
-        "margin is 0 or less: CNN on mwh), and its feature MSE over its image MSE "
+        "share from its Tables 1 and 3, the mean over its three tasks (leaving out a task where "
+        "its clean margin is 0 or less), and its feature MSE over its image MSE "
         f"({PAPER_IMAGE_MSE_DTC}) on dtc, the one task it gives them for.",
         *_study_note(
             sum(c[cols[0]]["backfilled"] for c in cells.values()),
@@ -824,11 +833,11 @@ def half_margin_level(
     """The first noise level of a ``study_noise`` curve at which the score (``statistic``)
     keeps less than half its clean margin over random actions (``zero``): a level, None if it
     never falls so far, "n/a" if the clean score is not above random."""
-    clean = curve[0]["eval"][statistic]["mean"] - zero
-    if clean <= 0:
+    clean = curve[0]["eval"][statistic]["mean"]
+    if margin_kept(clean, clean, zero) is None:
         return "n/a"
     for point in curve[1:]:
-        if point["eval"][statistic]["mean"] - zero < 0.5 * clean:
+        if margin_kept(clean, point["eval"][statistic]["mean"], zero) < 0.5:
             return point["level"]
     return None
 
