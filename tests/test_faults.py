@@ -6,6 +6,7 @@ writer), never through a mode of the library.
 
 import errno
 import json
+import logging
 import shutil
 import subprocess
 import sys
@@ -211,6 +212,32 @@ for k in range(int(sys.argv[2])):
 time.sleep(1.0)  # TensorStore's late callbacks would print by now
 print("done")
 """
+
+
+@pytest.mark.parametrize("debug", ["", "1"])
+def test_orbax_s_log_of_a_failed_write_thread_is_left_to_the_save_s_one_line(monkeypatch, debug):
+    # The race of the full tmpfs below: a write thread that fails after its save has raised
+    # logged its traceback after the one-line error, once the logger's level was restored.
+    monkeypatch.setenv("VRBFN_DEBUG", debug)
+    seen = []
+    handler = logging.Handler()
+    handler.emit = lambda record: seen.append(record.getMessage())
+    absl = logging.getLogger("absl")
+    absl.addHandler(handler)
+    try:
+        absl.error(
+            "[process=%d][thread=%s][operation_id=%s] _SignalingThread.run()"
+            " raised an exception: %s",
+            0,
+            "array_type_handler",
+            1,
+            "RESOURCE_EXHAUSTED: No space left on device",
+        )
+        absl.error("another error")
+    finally:
+        absl.removeHandler(handler)
+    assert seen[-1] == "another error"
+    assert len(seen) == (2 if debug else 1), seen
 
 
 @pytest.fixture

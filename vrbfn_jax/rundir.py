@@ -19,6 +19,7 @@ import os
 import shutil
 import sys
 import tempfile
+import threading
 from pathlib import Path
 
 import jax
@@ -293,13 +294,40 @@ def held_stderr():
         try:
             yield text
         except BaseException:
-            if os.environ.get("VRBFN_DEBUG", "") not in ("", "0"):
+            if _debug():
                 os.write(saved, text().encode())
             raise
         finally:
             sys.stderr.flush()
             os.dup2(saved, 2)
             os.close(saved)
+
+
+def _debug() -> bool:
+    return os.environ.get("VRBFN_DEBUG", "") not in ("", "0")
+
+
+class _ReportedWriteFailures(logging.Filter):
+    """Drops Orbax's log of a write thread's exception (absl, ERROR, with its traceback). The
+    thread hands that exception to its save, which raises it, and the caller reports it in one
+    line. When another write of the same save fails first, the save raises before this thread
+    ends, so its log would come after that line, at whatever level the logger has by then."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return _debug() or "_SignalingThread.run() raised" not in str(record.msg)
+
+
+logging.getLogger("absl").addFilter(_ReportedWriteFailures())
+
+
+def _orbax_threads() -> list[threading.Thread]:
+    """Orbax's live write threads (its futures' ``_SignalingThread``), where this Orbax has them."""
+    from orbax.checkpoint._src.futures import future
+
+    kind = getattr(future, "_SignalingThread", None)
+    if not isinstance(kind, type):
+        return []
+    return [t for t in threading.enumerate() if isinstance(t, kind) and t.is_alive()]
 
 
 @contextlib.contextmanager
@@ -428,9 +456,12 @@ class Checkpoints:
 
     def _discard_partial(self) -> None:
         """Removes what a failed save left: Orbax's temporary folders, once its threads that
-        may still write into them have stopped."""
+        may still write into them have stopped (``close`` does not wait for the write threads of
+        a save that raised before they ended)."""
         with _quiet_failures(), contextlib.suppress(Exception):
             self._mgr.close()
+            for thread in _orbax_threads():
+                thread.join(DRAIN_S)
         for tmp in self.dir.glob("*.orbax-checkpoint-tmp*"):
             shutil.rmtree(tmp, ignore_errors=True)
 
