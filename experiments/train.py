@@ -27,7 +27,7 @@ from collections.abc import Callable
 
 from vrbfn_jax import config as C
 from vrbfn_jax import record
-from vrbfn_jax.rundir import CheckpointError, RunIOError, io_failure
+from vrbfn_jax.rundir import DEBUG_ENV, CheckpointError, RunIOError, debug_asked, io_failure
 
 
 def _one_line_tyro_error(text: str) -> str:
@@ -73,13 +73,10 @@ def cli(cls, argv: list[str], description: str, default=None):
         raise
 
 
-DEBUG_ENV = "VRBFN_DEBUG"
-
-
 def split_debug(argv: list[str]) -> tuple[list[str], bool]:
     """``argv`` without ``--debug``, and whether a traceback was asked for (``--debug`` or
     ``VRBFN_DEBUG=1``)."""
-    debug = "--debug" in argv or os.environ.get(DEBUG_ENV, "") not in ("", "0")
+    debug = "--debug" in argv or debug_asked()
     if debug:
         os.environ[DEBUG_ENV] = "1"  # the library's quieted writes show their output too
     return [a for a in argv if a != "--debug"], debug

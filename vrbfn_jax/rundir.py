@@ -294,7 +294,7 @@ def held_stderr():
         try:
             yield text
         except BaseException:
-            if _debug():
+            if debug_asked():
                 os.write(saved, text().encode())
             raise
         finally:
@@ -303,8 +303,12 @@ def held_stderr():
             os.close(saved)
 
 
-def _debug() -> bool:
-    return os.environ.get("VRBFN_DEBUG", "") not in ("", "0")
+DEBUG_ENV = "VRBFN_DEBUG"  # set (not "" or "0"): failures show their tracebacks too
+
+
+def debug_asked() -> bool:
+    """Whether ``VRBFN_DEBUG`` asks for tracebacks (the CLI's ``--debug`` sets it)."""
+    return os.environ.get(DEBUG_ENV, "") not in ("", "0")
 
 
 class _ReportedWriteFailures(logging.Filter):
@@ -314,7 +318,7 @@ class _ReportedWriteFailures(logging.Filter):
     ends, so its log would come after that line, at whatever level the logger has by then."""
 
     def filter(self, record: logging.LogRecord) -> bool:
-        return _debug() or "_SignalingThread.run() raised" not in str(record.msg)
+        return debug_asked() or "_SignalingThread.run() raised" not in str(record.msg)
 
 
 logging.getLogger("absl").addFilter(_ReportedWriteFailures())
