@@ -402,6 +402,14 @@ def start_ray(address: str | None, setup_hook: str | None = None) -> None:
             )
             why = "refused this driver's token" if gave else "asks for a token, and none was given"
             raise ClusterError(f"the Ray cluster at {address} {why}; {TOKEN_HELP}") from None
+        except Exception as err:  # noqa: BLE001 - Ray's own startup failures are bare Exceptions
+            if type(err) is not Exception:
+                raise
+            where = f"join the Ray cluster at {address}" if address else "start its Ray cluster"
+            raise ClusterError(
+                f"the sweep could not {where} ({_error_line(err)}); a loaded machine can make "
+                "Ray's start time out: run the same command again (finished cells are skipped)"
+            ) from None
     global _dashboard
     _dashboard = getattr(context, "dashboard_url", None) or None
     if address:

@@ -391,3 +391,31 @@ def test_an_unreachable_cluster_is_one_line(tmp_path):
     assert res.returncode == 1
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1 and "no Ray cluster answers at 127.0.0.1:" in lines[0], res.stderr
+
+
+def test_a_ray_start_that_times_out_is_one_line(tmp_path, monkeypatch, capsys):
+    # Ray raises a bare Exception when its own processes do not come up in time (seen on a
+    # loaded 2-core machine); the sweep says so in one line and exits 1, its cells untouched.
+    def timed_out(**_):
+        raise Exception(
+            "The current node timed out during startup. This could happen because some of "
+            "the raylet failed to startup or the GCS has become overloaded."
+        )
+
+    monkeypatch.setattr(ray, "init", timed_out)
+    with pytest.raises(S.ClusterError, match="could not start its Ray cluster .*timed out"):
+        S.start_ray(None)
+    monkeypatch.chdir(tmp_path)
+    argv = ["--envs", "hgs", "--seeds", "0", "--runs", str(tmp_path / "runs"), "--", *TINY]
+    assert S.main(argv) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: the sweep could not start"), err
+    assert "run the same command again" in err[0]
+    assert not (tmp_path / "runs" / "hgs" / "vrbfn" / "seed0" / "metrics.csv").exists()
+
+    def broken(**_):
+        raise TypeError("a bug of ours, not Ray's start")
+
+    monkeypatch.setattr(ray, "init", broken)  # a programming error keeps its traceback
+    with pytest.raises(TypeError):
+        S.start_ray(None)
