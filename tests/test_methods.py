@@ -380,8 +380,39 @@ def test_pretraining_cache_without_its_checkpoints_is_rebuilt(tmp_path):
     shutil.rmtree(path / "checkpoints")
     logs = []
     pretrain.ensure(C.resolve(dataclasses.replace(cfg, seed=1)), log=logs.append, progress=False)
-    assert any("its checkpoint is not in the cache: pre-training again" in m for m in logs)
+    assert any("neither its checkpoint nor" in m and "pre-training again" in m for m in logs)
     assert not any("gathering" in m for m in logs)
+    chex.assert_trees_all_equal(pretrain.load(cfg), before)
+
+
+@pytest.mark.slow
+def test_committed_pretraining_cache_serves_new_seeds_from_its_kept_autoencoder(tmp_path):
+    # As a cache committed under results/: its records and autoencoder.safetensors, neither
+    # checkpoints nor frames. A new PPO seed trains on the kept pass, pre-training nothing.
+    from safetensors.numpy import load_file, save_file
+
+    cfg = _cfg(tmp_path, "auto", *TINY_AUTO)
+    path = pretrain.ensure(C.resolve(cfg), log=quiet, progress=False)
+    before = pretrain.load(cfg)
+    named = pretrain.names(cfg)  # the kept file, as an auto run that keeps its agent writes it
+    shutil.rmtree(path / "checkpoints")
+    (path / "frames.npy").unlink()
+    kept_file = path / pretrain.KEPT
+    tensors = load_file(str(kept_file))
+    save_file(tensors, str(kept_file))  # a file written before the epoch was in its metadata
+    logs = []
+    out = T.train(dataclasses.replace(cfg, seed=1), log=logs.append, progress=False)
+    assert out.status == "finished"
+    assert not any("pre-training again" in m or "gathering" in m for m in logs)
+    assert not (path / "checkpoints").exists()
+    chex.assert_trees_all_equal(pretrain.load(cfg), before)
+    assert pretrain.names(cfg)["sha256"] != named["sha256"]  # the rewritten file, not rebuilt
+    # A kept file of another pass is not taken for the one this config uses.
+    used = json.loads((path / "losses.json").read_text())["used"]
+    save_file(tensors, str(kept_file), metadata={"epoch": str(used + 1)})
+    logs = []
+    pretrain.ensure(C.resolve(cfg), log=logs.append, progress=False)
+    assert any("pre-training again" in m for m in logs)
     chex.assert_trees_all_equal(pretrain.load(cfg), before)
 
 

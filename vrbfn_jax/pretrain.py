@@ -11,7 +11,8 @@ per epoch, all kept: pretraining resumes from the last, and a config that stops 
 own), ``losses.json`` (the loss history and the epoch used), ``loss.png`` (train and held-out
 reconstruction MSE), ``reconstructions.png`` (the paper's Figure 11) and, once an auto run has
 kept its agent, ``autoencoder.safetensors``: the autoencoder at the pass used, which every auto
-agent file of the cache names by its sha256 (the agents keep their heads alone).
+agent file of the cache names by its sha256 (the agents keep their heads alone), and which, in a
+cache without its checkpoints (a committed one), serves new PPO seeds as the checkpoint would.
 
 How long: passes until the held-out MSE gains less than ``auto.plateau`` in one, at most
 ``auto.epochs`` (:func:`stop_epoch`).
@@ -189,13 +190,15 @@ def _ensure(plan: C.Plan, log, progress: bool | None) -> Path:
     a = cfg.auto
     done = _read_losses(path)
     if done is not None and done.get("used") == stop_epoch(done["heldout"], a.epochs, a.plateau):
-        if _has_pass(path, done["used"]):
+        # A committed cache keeps no checkpoints, but its kept autoencoder is that pass's
+        # params exactly, so every PPO seed can train on it without pre-training again.
+        if _has_pass(path, done["used"]) or _kept_pass(path) == done["used"]:
             return path
-        # A cache copied without its checkpoints (they are not committed) would fail every PPO
-        # seed at load time; the pass is rebuilt instead, from the kept frames if they are there.
+        # Otherwise every PPO seed would fail at load time; the pass is rebuilt instead, from
+        # the kept frames if they are there.
         log(
-            f"auto: {path / 'losses.json'} names epoch {done['used']}, but its checkpoint is "
-            "not in the cache: pre-training again"
+            f"auto: {path / 'losses.json'} names epoch {done['used']}, but neither its "
+            f"checkpoint nor {KEPT} at that epoch is in the cache: pre-training again"
         )
     use_bar = sys.stderr.isatty() if progress is None else progress
     path.mkdir(parents=True, exist_ok=True)
@@ -221,6 +224,8 @@ def _ensure(plan: C.Plan, log, progress: bool | None) -> Path:
 
 def _has_pass(path: Path, epoch: int) -> bool:
     """Whether the cache holds the checkpoint of pass ``epoch``."""
+    if not (path / "checkpoints").is_dir():
+        return False  # and no empty folder is made in a committed cache
     ckpt = rundir.Checkpoints(path, keep=None)
     try:
         return epoch in ckpt.steps()
@@ -342,12 +347,41 @@ def _pretrain(cfg: C.TrainConfig, path, frames, train_idx, val_idx, log, use_bar
 KEPT = "autoencoder.safetensors"
 
 
+def _kept_pass(path: Path) -> int | None:
+    """The pass whose params the cache's :data:`KEPT` file holds (None without one): the epoch
+    in its metadata, or, in a file written before it carried one, the pass the cache's own
+    pretraining chose (``losses.json``'s ``used``), the pass :func:`names` wrote it at."""
+    f = path / KEPT
+    if not f.is_file():
+        return None
+    from safetensors import safe_open
+
+    meta = safe_open(str(f), framework="numpy").metadata() or {}
+    if "epoch" in meta:
+        return int(meta["epoch"])
+    done = _read_losses(path)
+    return None if done is None else done.get("used")
+
+
+def _read_kept(f: Path) -> dict:
+    """A :data:`KEPT` file's params tree (encoder and decoder), as jax arrays."""
+    from safetensors.numpy import load_file
+
+    flat = load_file(str(f))
+    tree = traverse_util.unflatten_dict({tuple(k.split("/")): v for k, v in flat.items()})
+    return jax.tree.map(jnp.asarray, tree)
+
+
 def _pass_params(cfg: C.TrainConfig, path: Path) -> dict:
-    """The params of the pass :func:`stop_epoch` chooses, from the cache's checkpoints."""
+    """The params of the pass :func:`stop_epoch` chooses, from the cache's checkpoints, or from
+    its :data:`KEPT` file where that holds the pass and the checkpoints are gone (a committed
+    cache)."""
     done = _read_losses(path)
     used = None if done is None else stop_epoch(done["heldout"], cfg.auto.epochs, cfg.auto.plateau)
     if used is None:
         raise C.ConfigError(f"no pre-trained autoencoder in {path}; run the auto method first")
+    if not _has_pass(path, used) and _kept_pass(path) == used:
+        return _read_kept(path / KEPT)
     _, like, tx = _like(cfg)
     ckpt = rundir.Checkpoints(path, keep=None)
     try:
@@ -370,8 +404,11 @@ def names(cfg: C.TrainConfig) -> dict:
     if not f.exists():
         from safetensors.numpy import save
 
+        done = _read_losses(path)
+        used = stop_epoch(done["heldout"], cfg.auto.epochs, cfg.auto.plateau)
         flat = traverse_util.flatten_dict(_pass_params(cfg, path), sep="/")
-        record.write_text(f, save({k: np.asarray(v) for k, v in flat.items()}))
+        tensors = {k: np.asarray(v) for k, v in flat.items()}
+        record.write_text(f, save(tensors, metadata={"epoch": str(used)}))
     rel = path.relative_to(Path(cfg.runs).resolve())
     return {"pretrained": rel.as_posix(), "sha256": _sha256(f)}
 
@@ -396,11 +433,7 @@ def load(cfg: C.TrainConfig, named: dict | None = None) -> dict:
     holds exactly that autoencoder."""
     if not named:
         return _pass_params(cfg, cache_path(cfg))
-    from safetensors.numpy import load_file
-
-    flat = load_file(str(_find(cfg, named)))
-    tree = traverse_util.unflatten_dict({tuple(k.split("/")): v for k, v in flat.items()})
-    return jax.tree.map(jnp.asarray, tree)
+    return _read_kept(_find(cfg, named))
 
 
 def _plot(
