@@ -372,14 +372,21 @@ def _read_kept(f: Path) -> dict:
     return jax.tree.map(jnp.asarray, tree)
 
 
-def _pass_params(cfg: C.TrainConfig, path: Path) -> dict:
-    """The params of the pass :func:`stop_epoch` chooses, from the cache's checkpoints, or from
-    its :data:`KEPT` file where that holds the pass and the checkpoints are gone (a committed
-    cache)."""
+def _used(cfg: C.TrainConfig, path: Path) -> int:
+    """The pass :func:`stop_epoch` chooses from the cache's ``losses.json``; refused in one
+    line while the cache has not reached it."""
     done = _read_losses(path)
     used = None if done is None else stop_epoch(done["heldout"], cfg.auto.epochs, cfg.auto.plateau)
     if used is None:
         raise C.ConfigError(f"no pre-trained autoencoder in {path}; run the auto method first")
+    return used
+
+
+def _pass_params(cfg: C.TrainConfig, path: Path) -> dict:
+    """The params of the pass :func:`stop_epoch` chooses, from the cache's checkpoints, or from
+    its :data:`KEPT` file where that holds the pass and the checkpoints are gone (a committed
+    cache)."""
+    used = _used(cfg, path)
     if not _has_pass(path, used) and _kept_pass(path) == used:
         return _read_kept(path / KEPT)
     _, like, tx = _like(cfg)
@@ -404,11 +411,9 @@ def names(cfg: C.TrainConfig) -> dict:
     if not f.exists():
         from safetensors.numpy import save
 
-        done = _read_losses(path)
-        used = stop_epoch(done["heldout"], cfg.auto.epochs, cfg.auto.plateau)
         flat = traverse_util.flatten_dict(_pass_params(cfg, path), sep="/")
         tensors = {k: np.asarray(v) for k, v in flat.items()}
-        record.write_text(f, save(tensors, metadata={"epoch": str(used)}))
+        record.write_text(f, save(tensors, metadata={"epoch": str(_used(cfg, path))}))
     rel = path.relative_to(Path(cfg.runs).resolve())
     return {"pretrained": rel.as_posix(), "sha256": _sha256(f)}
 
